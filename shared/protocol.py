@@ -79,6 +79,10 @@ class Keys:
     def feedback(self, robot: str) -> str:
         return f"{self.prefix}/{robot}/feedback"
 
+    # base -> trainer
+    def annotation(self) -> str:
+        return f"{self.prefix}/base/annotation"
+
     # liveliness tokens
     def alive(self, robot: str, service: str) -> str:
         return f"{self.prefix}/alive/{robot}/{service}"
@@ -296,7 +300,36 @@ class Status(Message):
     counters: dict = field(default_factory=dict)  # e.g. outbox_count, memory_size, bad_messages
 
 
-MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Frame, Scene, SceneAck, Feedback, Status)}
+@dataclass(frozen=True)
+class Annotation(Message):
+    """``{p}/base/annotation``: the operator's boxes on an interesting scene, for the trainer.
+
+    ``id`` makes it idempotent; ``image`` references the stored scene image at the base (the
+    inbox serves it); boxes are ``{box: [x1, y1, x2, y2] in image pixels, label, score}``.
+    """
+
+    TYPE: ClassVar[str] = "annotation"
+    SPEC: ClassVar[dict[str, str]] = {"id": "str", "robot": "robot", "seq": "int", "image": "str",
+                                      "width": "int", "height": "int", "boxes": "boxes", "stamp": "float"}
+    id: str
+    robot: str
+    seq: int
+    image: str
+    width: int
+    height: int
+    boxes: list
+    stamp: float
+
+    def validate(self) -> None:
+        if not self.id:
+            raise ProtocolError("id: empty")
+        for i, b in enumerate(self.boxes):
+            x1, y1, x2, y2 = b["box"]
+            if x1 < 0 or y1 < 0 or x2 > self.width or y2 > self.height:
+                raise ProtocolError(f"boxes[{i}].box: {b['box']} is not inside the {self.width}x{self.height} image")
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Frame, Scene, SceneAck, Feedback, Status, Annotation)}
 
 
 def encode(msg: Message) -> bytes:
