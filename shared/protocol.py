@@ -345,7 +345,7 @@ def decode(cls: type[Message], payload: bytes | bytearray | memoryview) -> Messa
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     try:
-        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=MAX_JPEG_BYTES,
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=MAX_PAYLOAD_BYTES,
                                max_str_len=64 * 1024, max_array_len=4096, max_map_len=1024)
     except Exception as e:  # msgpack raises several unrelated types for truncated/garbage input
         raise ProtocolError(f"not a msgpack message: {type(e).__name__}: {e}") from None
