@@ -1,0 +1,186 @@
+"""``airint robot filter``: score frames for interestingness and ship the best to the base.
+
+Frames arrive latest-wins; each is read against and written into the visual memory; selected
+scenes go to the durable outbox, which sends them (highest score first) until acked. An
+"uninteresting" verdict writes that scene's features into the memory again, so similar scenes
+score lower from then on.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from shared.bus import LatestSlot, Mailbox, RateMeter, open_session, put, subscribe
+from shared.interest import InterestScorer
+from shared.protocol import Feedback, Frame, Keys, ProtocolError, Scene, SceneAck, decode
+from shared.selection import make_selector
+from services.robot.outbox import Outbox, PendingScene
+from services.runtime import StatusReporter, start_service, stop_event
+
+log = logging.getLogger("filter")
+
+
+class BadMessages:
+    """Counts rejected messages per kind and logs them without flooding the console."""
+
+    def __init__(self):
+        self.counts: dict[str, int] = {}
+
+    def reject(self, kind: str, key: str, error: Exception) -> None:
+        n = self.counts[kind] = self.counts.get(kind, 0) + 1
+        if n <= 5 or n % 100 == 0:
+            log.warning("rejected %s #%d on %s: %s", kind, n, key, error)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class RobotFilter:
+    """The filter's logic, free of Zenoh: feed it messages, it tells what to publish."""
+
+    def __init__(self, cfg, scorer: InterestScorer, outbox: Outbox, memory_path: Path | None = None):
+        f = cfg["filter"]
+        self.robot = cfg["bus"]["robot_id"]
+        self.scorer, self.outbox = scorer, outbox
+        self.select = make_selector(f["threshold_mode"], f["threshold"], f["target_ratio"],
+                                    f["ratio_window"], f["warmup_frames"])
+        self.feedback_writes = f["feedback_writes"]
+        self.memory_path = memory_path
+        self.bad = BadMessages()
+        self.frames_scored = 0
+        self.last_score = 0.0
+        if memory_path and memory_path.exists():
+            self._load_memory(memory_path)
+
+    def _load_memory(self, path: Path) -> None:
+        try:
+            self.scorer.memory.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+            log.info("memory restored from %s", path)
+        except (ValueError, RuntimeError, OSError) as e:
+            log.warning("memory snapshot %s not used (%s); starting from a fresh memory", path, e)
+
+    def save_memory(self) -> None:
+        if self.memory_path:
+            tmp = self.memory_path.with_suffix(".tmp")
+            torch.save(self.scorer.memory.state_dict(), tmp)
+            tmp.replace(self.memory_path)  # atomic: a crash mid-save keeps the previous snapshot
+
+    def on_frame(self, key: str, payload: bytes) -> int | None:
+        """Score one frame; returns the new scene's seq if it was selected."""
+        try:
+            frame = decode(Frame, payload)
+            img = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
+            if img is None:
+                raise ProtocolError("jpeg: cannot be decoded as an image")
+        except ProtocolError as e:
+            self.bad.reject("frame", key, e)
+            return None
+        scored = self.scorer.score(img)
+        self.frames_scored += 1
+        self.last_score = scored.score
+        if not self.select(scored.score):
+            return None
+        seq = self.outbox.next_seq()
+        self.outbox.add(PendingScene(seq, frame.seq, frame.stamp, scored.score, scored.raw, "memory",
+                                     frame.width, frame.height, frame.jpeg, [], 0))
+        self.outbox.keep_features(seq, scored.features)
+        return seq
+
+    def on_ack(self, key: str, payload: bytes) -> None:
+        try:
+            ack = decode(SceneAck, payload)
+        except ProtocolError as e:
+            self.bad.reject("scene_ack", key, e)
+            return
+        if ack.robot == self.robot:
+            self.outbox.ack(ack.seq)
+
+    def on_feedback(self, key: str, payload: bytes) -> bool:
+        """Apply an "uninteresting" verdict once (ids make re-sent verdicts harmless)."""
+        try:
+            fb = decode(Feedback, payload)
+        except ProtocolError as e:
+            self.bad.reject("feedback", key, e)
+            return False
+        if fb.robot != self.robot or self.outbox.feedback_applied(fb.id):
+            return False
+        features = self.outbox.features(fb.seq)
+        if features is None:
+            log.warning("feedback %s for scene %d: its features are no longer kept; ignored", fb.id, fb.seq)
+            self.outbox.record_feedback(fb.id, fb.seq)
+            return False
+        self.scorer.learn_uninteresting(features, self.feedback_writes)
+        self.outbox.record_feedback(fb.id, fb.seq)
+        log.info("scene %d marked uninteresting: written into memory %d times", fb.seq, self.feedback_writes)
+        return True
+
+    def scenes_to_send(self) -> list[Scene]:
+        """Due scenes as messages, marked sent (the caller puts them on the wire)."""
+        out = []
+        for p in self.outbox.due():
+            out.append(Scene(self.robot, p.seq, p.stamp, p.score, p.jpeg, p.width, p.height, p.source,
+                             p.memory_score, p.boxes, p.head_version, p.frame_seq))
+            self.outbox.mark_sent(p.seq)
+        return out
+
+    def counters(self) -> dict:
+        c = {"frames_scored": self.frames_scored, "outbox_count": len(self.outbox),
+             "outbox_bytes": self.outbox.nbytes, "memory_size": self.scorer.memory.n,
+             "last_score": self.last_score, "bad_messages": self.bad.total}
+        threshold = getattr(self.select, "threshold", None)
+        if threshold is not None and np.isfinite(threshold):
+            c["threshold"] = threshold
+        for name in ("selected", "evicted", "sent", "resent", "acked", "feedback_applied"):
+            c[name] = self.outbox.counter(name)
+        return c
+
+
+def main(cfg) -> int:
+    log_ = start_service("filter", cfg)
+    stop = stop_event()
+    robot, keys, ob = cfg["bus"]["robot_id"], Keys(cfg["bus"]["prefix"]), cfg["outbox"]
+    state = Path(cfg["runtime"]["state_dir"]) / robot
+    state.mkdir(parents=True, exist_ok=True)
+    scorer = InterestScorer.from_config(cfg)
+    outbox = Outbox(state / "outbox.sqlite", ob["max_count"], ob["max_bytes"], ob["in_flight"],
+                    ob["resend_timeout_s"], cfg["filter"]["feature_store"])
+    core = RobotFilter(cfg, scorer, outbox, state / "memory.pt")
+    if cfg["memory"]["prefill"]:
+        from services.robot.sources import image_folder
+        log_.info("prefilled memory with %d scenes", scorer.prefill(image_folder(Path(cfg["memory"]["prefill"]))))
+    log_.info("outbox holds %d scenes from before", len(outbox))
+    frames, control = LatestSlot(), Mailbox()
+    with open_session(cfg["zenoh"]) as session:
+        subs = [subscribe(session, keys.frame(robot), frames),
+                subscribe(session, keys.scene_ack(robot), control),
+                subscribe(session, keys.feedback(robot), control)]
+        token = session.liveliness().declare_token(keys.alive(robot, "filter"))
+        status = StatusReporter(session, keys, robot, "filter", cfg["runtime"]["status_period_s"])
+        meter, last_snapshot = RateMeter(), time.monotonic()
+        log_.info("scoring frames of %s (memory N=%d)", keys.frame(robot), scorer.memory.n)
+        while not stop.is_set():
+            for key, payload in control.drain():
+                (core.on_ack if key.endswith("scene-ack") else core.on_feedback)(key, payload)
+            item = frames.take(timeout=0.05)
+            if item is not None:
+                core.on_frame(*item)
+                meter.tick()
+            for scene in core.scenes_to_send():
+                put(session, keys.scene(robot, scene.seq), scene.encode(), "scene")
+            status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced})
+            if time.monotonic() - last_snapshot > cfg["filter"]["snapshot_period_s"]:
+                core.save_memory()
+                last_snapshot = time.monotonic()
+        core.save_memory()
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+    log_.info("stopped; %d scenes wait in the outbox", len(outbox))
+    outbox.close()
+    return 0

@@ -1,0 +1,209 @@
+"""Robot side over real Zenoh: router, camera and filter processes, and a test base on loopback."""
+from __future__ import annotations
+
+import signal
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.bus import Mailbox, open_session, put, subscribe, wait_until
+from shared.config import load_config
+from shared.protocol import Feedback, Keys, ProtocolError, Scene, SceneAck, Status, decode
+from tests.procs import Service, free_port
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+KEYS = Keys("airint")
+ROBOT = "testbot"
+
+
+@pytest.fixture
+def router():
+    port = free_port()
+    cfg = load_config(env={})
+    endpoint = f"tcp/127.0.0.1:{port}"
+    session = open_session(cfg["zenoh"], mode="router", listen=[endpoint], connect=[])
+    yield endpoint
+    session.close()
+
+
+@pytest.fixture
+def frames_dir(tmp_path):
+    """12 distinct scenes: coloured blocks on noise, so the backbone sees real differences."""
+    rng = np.random.default_rng(1)
+    d = tmp_path / "frames"
+    d.mkdir()
+    for i in range(12):
+        img = rng.integers(0, 60, (240, 320, 3), dtype=np.uint8)
+        x, y = (i * 23) % 200, (i * 37) % 140
+        cv2.rectangle(img, (x, y), (x + 100, y + 80), [int(c) for c in rng.integers(80, 255, 3)], -1)
+        cv2.imwrite(str(d / f"{i:03d}.jpg"), img)
+    return d
+
+
+class ProbeBase:
+    """A stand-in for the base station: receives scenes, acks them (or not), reads status."""
+
+    def __init__(self, endpoint: str, ack: bool = True):
+        self.session = open_session(load_config(env={})["zenoh"], connect=[endpoint])
+        self.scenes, self.status = Mailbox(), Mailbox()
+        self.received: list[Scene] = []
+        self.latest_status: dict = {}
+        self.ack = ack
+        self.ignore_first = False
+        self._seen: set[int] = set()
+        self.subs = [subscribe(self.session, KEYS.scenes(ROBOT), self.scenes),
+                     subscribe(self.session, KEYS.status(ROBOT), self.status)]
+
+    def pump(self) -> None:
+        for _, payload in self.scenes.drain():
+            scene = decode(Scene, payload)
+            self.received.append(scene)
+            first = scene.seq not in self._seen
+            self._seen.add(scene.seq)
+            if self.ack and not (self.ignore_first and first):
+                put(self.session, KEYS.scene_ack(ROBOT), SceneAck(ROBOT, scene.seq).encode(), "control")
+        for _, payload in self.status.drain():
+            st = decode(Status, payload)
+            self.latest_status[st.service] = st.counters
+
+    def filter_counter(self, name: str) -> float:
+        self.pump()
+        return self.latest_status.get("filter", {}).get(name, -1)
+
+    def wait(self, predicate, timeout: float = 60.0) -> bool:
+        return wait_until(lambda: (self.pump(), predicate())[1], timeout, 0.1)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def filter_args(endpoint, state_dir, *extra):
+    return ["robot", "filter", "--robot-id", ROBOT, "--connect", endpoint, "--state-dir", str(state_dir),
+            "--threshold-mode", "fixed", "--threshold", "0.0", *extra]
+
+
+def camera_args(endpoint, source, fps=8, loop=False):
+    return ["robot", "camera", "--robot-id", ROBOT, "--connect", endpoint, "--source", str(source),
+            "--fps", str(fps), "--loop" if loop else "--no-loop"]
+
+
+FAST_RESEND = {"AIRINT__OUTBOX__RESEND_TIMEOUT_S": "1.0", "AIRINT__RUNTIME__STATUS_PERIOD_S": "0.2"}
+
+
+def test_camera_filter_base_with_acks(router, frames_dir, tmp_path):
+    base = ProbeBase(router)
+    filt = Service("filter", filter_args(router, tmp_path / "state"), FAST_RESEND)
+    try:
+        assert filt.wait_for_output("scoring frames", 60), filt.output
+        cam = Service("camera", camera_args(router, frames_dir))
+        assert cam.proc.wait(30) == 0, cam.output
+        assert base.wait(lambda: base.filter_counter("frames_scored") >= 10
+                         and base.filter_counter("acked") == base.filter_counter("selected")
+                         and base.filter_counter("outbox_count") == 0, 60), (base.latest_status, filt.output)
+        seqs = sorted({s.seq for s in base.received})
+        assert seqs == list(range(len(seqs))) and len(seqs) >= 10
+        scene = base.received[0]
+        img = cv2.imdecode(np.frombuffer(scene.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (scene.height, scene.width, 3) == (320, 320, 3)
+        assert all(0.0 <= s.score <= 2.0 and s.source == "memory" for s in base.received)
+        assert "[filter]" in filt.output                       # log lines carry the service name
+    finally:
+        filt.stop()
+        base.close()
+    assert filt.proc.returncode == 0
+
+
+def test_malformed_payloads_on_every_key_are_survived(router, frames_dir, tmp_path):
+    base = ProbeBase(router)
+    filt = Service("filter", filter_args(router, tmp_path / "state"), FAST_RESEND)
+    try:
+        assert filt.wait_for_output("scoring frames", 60), filt.output
+        garbage = [b"", b"\xc1\xc1", b"\x93\x01\x02", b"\x81\xa1v\x63", b"\xff" * 1000]
+        for key in (KEYS.frame(ROBOT), KEYS.scene_ack(ROBOT), KEYS.feedback(ROBOT)):
+            for g in garbage:
+                put(base.session, key, g, "control")
+        # a valid message with a wrong image inside
+        from shared.protocol import Frame
+        put(base.session, KEYS.frame(ROBOT), Frame(ROBOT, 0, time.time(), b"\xff\xd8notajpeg", 10, 10).encode(), "frame")
+        # frames are latest-wins, so only some garbage frames reach the decoder; every control one does
+        assert base.wait(lambda: base.filter_counter("bad_messages") >= 2 * len(garbage) + 1, 30), filt.output
+        assert filt.alive()
+        cam = Service("camera", camera_args(router, frames_dir))
+        assert cam.proc.wait(30) == 0
+        assert base.wait(lambda: base.filter_counter("frames_scored") >= 8, 30), filt.output
+        assert "rejected frame" in filt.output and "rejected feedback" in filt.output
+    finally:
+        filt.stop()
+        base.close()
+
+
+def test_resend_after_missed_ack(router, frames_dir, tmp_path):
+    base = ProbeBase(router)
+    base.ignore_first = True        # every scene's first delivery "gets lost"
+    filt = Service("filter", filter_args(router, tmp_path / "state"), FAST_RESEND)
+    try:
+        assert filt.wait_for_output("scoring frames", 60), filt.output
+        cam = Service("camera", camera_args(router, frames_dir))
+        assert cam.proc.wait(30) == 0
+        assert base.wait(lambda: base.filter_counter("selected") >= 10
+                         and base.filter_counter("acked") == base.filter_counter("selected"), 90), base.latest_status
+        assert base.filter_counter("resent") >= base.filter_counter("selected")
+        counts = {}
+        for s in base.received:
+            counts[s.seq] = counts.get(s.seq, 0) + 1
+        assert all(c >= 2 for c in counts.values())
+    finally:
+        filt.stop()
+        base.close()
+
+
+def test_outbox_survives_filter_kill(router, frames_dir, tmp_path):
+    state = tmp_path / "state"
+    base = ProbeBase(router, ack=False)
+    filt = Service("filter", filter_args(router, state), FAST_RESEND)
+    try:
+        assert filt.wait_for_output("scoring frames", 60), filt.output
+        cam = Service("camera", camera_args(router, frames_dir))
+        assert cam.proc.wait(30) == 0
+        assert base.wait(lambda: base.filter_counter("selected") >= 8, 30), filt.output
+        selected = int(base.filter_counter("selected"))
+        filt.kill()                                    # SIGKILL: no chance to clean up
+        waiting = {s.seq for s in base.received}
+        base.ack = True
+        base.received.clear()
+        base.latest_status.clear()
+        filt = Service("filter", filter_args(router, state), FAST_RESEND)
+        assert filt.wait_for_output("outbox holds", 60), filt.output
+        assert base.wait(lambda: base.filter_counter("outbox_count") == 0, 60), filt.output
+        delivered = {s.seq for s in base.received}
+        assert len(delivered) == selected and waiting <= delivered
+        assert f"outbox holds {selected} scenes" in filt.output
+    finally:
+        filt.stop()
+        base.close()
+
+
+def test_feedback_over_zenoh_is_applied_once(router, frames_dir, tmp_path):
+    base = ProbeBase(router)
+    filt = Service("filter", filter_args(router, tmp_path / "state"), FAST_RESEND)
+    try:
+        assert filt.wait_for_output("scoring frames", 60), filt.output
+        cam = Service("camera", camera_args(router, frames_dir))
+        assert cam.proc.wait(30) == 0
+        assert base.wait(lambda: len(base.received) >= 3, 30)
+        seq = base.received[0].seq
+        fb = Feedback(ROBOT, seq, "uninteresting", "verdict-1").encode()
+        for _ in range(3):                              # a re-sent verdict changes nothing more
+            put(base.session, KEYS.feedback(ROBOT), fb, "control")
+        assert base.wait(lambda: base.filter_counter("feedback_applied") == 1, 20), filt.output
+        time.sleep(1.0)
+        assert base.filter_counter("feedback_applied") == 1
+        assert f"scene {seq} marked uninteresting" in filt.output
+    finally:
+        filt.stop(signal.SIGINT)
+        base.close()
+    assert filt.proc.returncode == 0
