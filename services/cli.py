@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from services import eval_aucop, eval_interest, replay_cli
 from shared.config import ConfigError, load_config
 
 
@@ -80,8 +81,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prefill", dest="memory.prefill", help="image folder of known-uninteresting scenes to write first")
 
     ev = sub.add_parser("eval", help="evaluations").add_subparsers(dest="eval_command", metavar="EVAL", required=True)
-    from services import eval_aucop, eval_interest
-
     p = ev.add_parser("aucop", help="AUC of online precision (ECCV'20) of score files against ground truth",
                       description="AUC-OP of per-frame scores against ground-truth interesting frames.")
     eval_aucop.add_arguments(p)
@@ -89,8 +88,6 @@ def build_parser() -> argparse.ArgumentParser:
                       description="Score a stream offline (no Zenoh) and write `frame_index score` lines.")
     _replay_flags(p)
     eval_interest.add_arguments(p)
-
-    from services import replay_cli
 
     rp = sub.add_parser("replay", help="mission replay tools").add_subparsers(dest="replay_command", metavar="TOOL", required=True)
     p = rp.add_parser("export", help="write a replay's frames, COCO boxes and ground truth",

@@ -34,7 +34,8 @@ class AdaptiveThreshold:
 
     The threshold is the (1 - target_ratio) quantile of the previous ``window`` scores, so it
     follows the scene: a long tunnel of similar frames lowers it, a busy stretch raises it.
-    Nothing is sent before ``warmup`` scores were seen (the memory starts random).
+    The first ``warmup`` scores are neither sent nor remembered: the memory starts random, so
+    every early frame scores high and would hold the threshold up for a whole window.
     """
 
     def __init__(self, target_ratio: float = 0.1, window: int = 100, warmup: int = 10):
@@ -44,15 +45,18 @@ class AdaptiveThreshold:
             raise ValueError("window must be >= 2 and warmup >= 0")
         self.target_ratio = float(target_ratio)
         self.warmup = int(warmup)
+        self._seen = 0
         self._scores: collections.deque = collections.deque(maxlen=int(window))
         self.threshold = float("inf")
 
     def __call__(self, score: float) -> bool:
-        enough = len(self._scores) >= max(self.warmup, 1)
-        if enough:
+        self._seen += 1
+        if self._seen <= self.warmup:
+            return False
+        if self._scores:
             self.threshold = float(np.quantile(np.asarray(self._scores), 1.0 - self.target_ratio))
         self._scores.append(float(score))
-        return enough and score >= self.threshold
+        return len(self._scores) > 1 and score >= self.threshold
 
 
 def make_selector(mode: str, threshold: float, target_ratio: float, window: int, warmup: int):

@@ -1,0 +1,79 @@
+"""The filter's logic with the real backbone and memory, without Zenoh."""
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.backbone import Backbone
+from shared.config import load_config
+from shared.interest import InterestScorer
+from shared.memory import VisualMemory
+from shared.protocol import Feedback, Frame
+from services.robot.filter import RobotFilter
+from services.robot.outbox import Outbox
+
+
+@pytest.fixture(scope="module")
+def backbone():
+    import torch
+
+    torch.set_num_threads(1)
+    return Backbone("local", 320)
+
+
+def scenes(n=6, seed=3):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        img = np.full((240, 320, 3), [int(c) for c in rng.integers(0, 255, 3)], np.uint8)
+        for _ in range(4):
+            x, y = int(rng.integers(0, 260)), int(rng.integers(0, 180))
+            cv2.circle(img, (x, y), int(rng.integers(10, 60)), [int(c) for c in rng.integers(0, 255, 3)], -1)
+        out.append(cv2.imencode(".jpg", img)[1].tobytes())
+    return out
+
+
+def make_filter(backbone, tmp_path, name):
+    cfg = load_config(env={}).override({("filter", "threshold_mode"): "fixed", ("filter", "threshold"): 0.0,
+                                        ("bus", "robot_id"): "r1"})
+    memory = VisualMemory(20, *backbone.feature_shape(), seed=0)
+    return RobotFilter(cfg, InterestScorer(backbone, memory), Outbox(tmp_path / f"{name}.sqlite"))
+
+
+def frame(seq, jpeg):
+    return Frame("r1", seq, time.time(), jpeg, 320, 240).encode()
+
+
+def test_feedback_makes_a_similar_scene_score_lower(backbone, tmp_path):
+    jpegs = scenes()
+    with_fb, without = make_filter(backbone, tmp_path, "a"), make_filter(backbone, tmp_path, "b")
+    seqs = {}
+    for f in (with_fb, without):
+        for i, j in enumerate(jpegs):
+            seqs[id(f), i] = f.on_frame("k", frame(i, j))
+    assert with_fb.on_feedback("k", Feedback("r1", seqs[id(with_fb), 0], "uninteresting", "fb-1").encode())
+    assert not with_fb.on_feedback("k", Feedback("r1", seqs[id(with_fb), 0], "uninteresting", "fb-1").encode())
+    with_fb.on_frame("k", frame(10, jpegs[0]))
+    without.on_frame("k", frame(10, jpegs[0]))
+    assert with_fb.last_score < without.last_score - 1e-3, (with_fb.last_score, without.last_score)
+    assert with_fb.outbox.counter("feedback_applied") == 1
+
+
+def test_repetition_lowers_interest(backbone, tmp_path):
+    jpeg = scenes(1, seed=9)[0]
+    f = make_filter(backbone, tmp_path, "c")
+    scores = []
+    for i in range(6):
+        f.on_frame("k", frame(i, jpeg))
+        scores.append(f.last_score)
+    assert all(b <= a + 1e-6 for a, b in zip(scores, scores[1:])), scores
+    assert scores[-1] < scores[0]
+
+
+def test_feedback_for_unknown_or_other_robot_is_ignored(backbone, tmp_path):
+    f = make_filter(backbone, tmp_path, "d")
+    assert not f.on_feedback("k", Feedback("r1", 999, "uninteresting", "x").encode())   # features unknown
+    assert not f.on_feedback("k", Feedback("r2", 0, "uninteresting", "y").encode())     # not ours
+    assert f.on_frame("k", frame(0, b"\xff\xd8garbage")) is None
+    assert f.bad.counts == {"frame": 1}
