@@ -1,6 +1,10 @@
 """The frame encoder: ImageNet MobileNetV2 features of a BGR uint8 frame.
 
-At 320 px the output is a 1280x10x10 feature cube, the x that the visual memory stores.
+At 320 px the output is a 320x10x10 feature cube (the last inverted-residual block, ``block17``)
+or 1280x10x10 (``last``: after the final 1x1 expansion conv): the x that the visual memory
+stores. ``block17`` is the default: the expansion is a per-pixel linear map of it, yet it makes
+the memory's work (bound by memory bandwidth over the cached spectra) 4x larger; on the default
+mission replay ``block17`` scored a similar or better AUC-OP (docs/design.md).
 """
 from __future__ import annotations
 
@@ -36,16 +40,22 @@ def preprocess(bgr: np.ndarray, input_size: int = 320, keep_aspect: bool = False
     return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))[None]
 
 
+FEATURE_LAYERS = {"block17": (18, 320), "last": (19, 1280)}  # name -> (modules of features kept, channels)
+
+
 class Backbone:
     """MobileNetV2 ``features`` in eval mode; ``encode(bgr)`` gives the (C, H, W) cube."""
 
-    channels = 1280
     stride = 32
 
-    def __init__(self, weights: str = "local", input_size: int = 320, keep_aspect: bool = False):
+    def __init__(self, weights: str = "local", input_size: int = 320, keep_aspect: bool = False,
+                 layer: str = "block17"):
+        if layer not in FEATURE_LAYERS:
+            raise ValueError(f"backbone layer must be one of {sorted(FEATURE_LAYERS)}, got {layer!r}")
+        depth, self.channels = FEATURE_LAYERS[layer]
         self.input_size = int(input_size)
         self.keep_aspect = bool(keep_aspect)
-        self.net = load_imagenet_features(weights).eval()
+        self.net = load_imagenet_features(weights)[:depth].eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
 

@@ -1,0 +1,104 @@
+"""``airint bench`` / ``make bench``: speed figures into one JSON file (and a readable table).
+
+Speed is measured here, not asserted in unit tests (timings flake on shared machines). Figures
+that depend on the machine are also given as ratios measured in the same run.
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _machine(threads: int) -> dict:
+    import torch
+
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
+            "torch_threads": threads, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def bench_filter(cfg, frames: int = 200) -> dict:
+    """Per-frame cost of the filter on the mission replay: JPEG decode, backbone, memory read + write.
+
+    The steps are those of ``InterestScorer.score``, timed one by one, on a real stream (where
+    the memory's attention is peaked, unlike the random-frame worst case of ``bench_memory``).
+    """
+    from services.cli import replay_from_config
+    from shared.interest import InterestScorer
+
+    replay = replay_from_config(cfg)
+    jpegs = [cv2.imencode(".jpg", fr.image)[1].tobytes() for _, fr in zip(range(frames + 5), replay)]
+    scorer = InterestScorer.from_config(cfg)
+    rows = []
+    for j in jpegs:
+        t0 = time.perf_counter()
+        img = cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)
+        t1 = time.perf_counter()
+        x = scorer.backbone.encode(img)
+        t2 = time.perf_counter()
+        scorer.memory.read(x)
+        scorer.memory.write(x)
+        t3 = time.perf_counter()
+        rows.append((t1 - t0, t2 - t1, t3 - t2))
+    rows = np.array(rows[5:]) * 1000  # the first frames warm up allocators and FFT plans
+    med = np.median(rows, axis=0)
+    frame_ms = float(np.median(rows.sum(axis=1)))
+    return {"frames": len(rows), "input_size": cfg["backbone"]["input_size"], "memory_size": cfg["memory"]["size"],
+            "stream": replay.description, "frame_ms_median": frame_ms, "frames_per_s": 1000.0 / frame_ms,
+            "decode_ms_median": float(med[0]), "backbone_ms_median": float(med[1]),
+            "memory_ms_median": float(med[2]), "memory_to_backbone": float(med[2] / med[1]),
+            "target_frames_per_s": 20.0, "target_memory_to_backbone": 0.25}
+
+
+def write_markdown(results: dict, path: Path) -> None:
+    m, f = results["machine"], results["filter"]
+    lines = ["# Benchmarks", "", f"Machine: {m['processor']}, {m['cpus']} CPUs, torch {m['torch']}, "
+             f"{m['torch_threads']} torch thread(s), {m['date']}. Written by `make bench` "
+             "(`bench/results.json` has every figure).", "",
+             "| figure | value | target |", "|---|---|---|",
+             f"| filter frames/s at {f['input_size']} px, mission replay (decode + backbone + memory, N={f['memory_size']}) "
+             f"| {f['frames_per_s']:.1f} | >= {f['target_frames_per_s']:.0f} |",
+             f"| backbone ms/frame | {f['backbone_ms_median']:.1f} | |",
+             f"| memory read + write ms/frame on the replay, N={f['memory_size']} | {f['memory_ms_median']:.1f} "
+             f"({f['memory_to_backbone']:.0%} of the backbone) | <= 25 % |"]
+    for n, row in results["memory"].items():
+        lines.append(f"| memory worst case (random frames) at {n}: read / write / read-then-write ms | "
+                     f"{row['read_ms']:.1f} / {row['write_ms']:.1f} / {row['read_then_write_ms']:.1f} "
+                     f"({row['ratio_to_backbone']:.0%} of the backbone) | |")
+    n100 = results["memory"].get("N=100", {})
+    if "naive_read_ms" in n100:
+        lines.append(f"| read at N=100: brute-force shifts / FFT re-transforming every cube / cached spectra ms | "
+                     f"{n100['naive_read_ms']:.0f} / {n100['uncached_fft_read_ms']:.0f} / {n100['read_ms']:.1f} | |")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main(cfg, out: str, quick: bool = False) -> int:
+    from services.runtime import limit_threads
+    from shared.bench_memory import bench_memory
+
+    threads = cfg["runtime"]["torch_threads"]
+    limit_threads(threads)
+    results = {"machine": _machine(threads)}
+    print("bench: filter frames/s ...", flush=True)
+    results["filter"] = bench_filter(cfg, frames=40 if quick else 200)
+    print("bench: memory read/write ...", flush=True)
+    mem = bench_memory(sizes=(100, 500, 1000), repeats=5 if quick else 20, naive_repeats=1 if quick else 3)
+    backbone_ms = results["filter"]["backbone_ms_median"]
+    for row in mem.values():
+        row["ratio_to_backbone"] = row["read_then_write_ms"] / backbone_ms
+    results["memory"] = mem
+    out_path = Path(out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(results, indent=2) + "\n")
+    write_markdown(results, out_path.with_name("README.md"))
+    print(json.dumps(results, indent=2))
+    print(f"bench: wrote {out_path} and {out_path.with_name('README.md')}")
+    return 0
