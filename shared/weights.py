@@ -91,14 +91,17 @@ def convert_flat_keys(state: dict) -> dict:
 def load_imagenet_features(source: str = "local"):
     """MobileNetV2 ``features`` with ImageNet weights.
 
-    ``source``: ``local`` (the cached offline file), ``imagenet`` (torchvision's download, for
-    users with internet) or a path to a ``.pt`` state dict in either key layout.
+    ``source``: ``local`` (the cached offline file); ``imagenet`` or a torchvision weights name
+    (``IMAGENET1K_V1``, ``IMAGENET1K_V2``, ``DEFAULT``: torchvision downloads them, for users
+    with internet); or a path to a ``.pt`` state dict in either key layout.
     """
     import torch
     from torchvision.models import MobileNet_V2_Weights, mobilenet_v2
 
     if source == "imagenet":
-        return mobilenet_v2(weights=MobileNet_V2_Weights.IMAGENET1K_V1).features
+        source = "IMAGENET1K_V1"
+    if source in MobileNet_V2_Weights.__members__:
+        return mobilenet_v2(weights=MobileNet_V2_Weights[source]).features
     path = weights_path() if source == "local" else Path(source)
     if not path.exists():
         hint = " (run `make setup` or `airint fetch-weights`)" if source == "local" else ""
