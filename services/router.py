@@ -6,7 +6,7 @@ from services.runtime import start_service, stop_event
 
 
 def main(cfg, listen: list[str] | None = None, connect: list[str] | None = None) -> int:
-    log = start_service("router", cfg)
+    log = start_service("router", cfg, uses_torch=False)
     stop = stop_event()
     listen = listen or cfg["zenoh"]["router_listen"]
     with open_session(cfg["zenoh"], mode="router", listen=listen, connect=connect or []) as session:

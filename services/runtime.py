@@ -12,13 +12,17 @@ from shared.logs import setup_logging
 from shared.protocol import Keys, Status
 
 
-def limit_threads(n: int) -> None:
-    """Pin BLAS/OpenMP and torch to ``n`` threads (set before heavy imports where possible)."""
+def limit_threads(n: int, uses_torch: bool = True) -> None:
+    """Pin BLAS/OpenMP (and torch, for services that use it) to ``n`` threads.
+
+    Services without a model pass ``uses_torch=False`` so they do not pay torch's import.
+    """
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(n)
-    import torch
+    if uses_torch:
+        import torch
 
-    torch.set_num_threads(max(1, int(n)))
+        torch.set_num_threads(max(1, int(n)))
     try:
         import cv2
 
@@ -27,8 +31,8 @@ def limit_threads(n: int) -> None:
         pass
 
 
-def start_service(name: str, cfg) -> logging.Logger:
-    limit_threads(cfg["runtime"]["torch_threads"])
+def start_service(name: str, cfg, uses_torch: bool = True) -> logging.Logger:
+    limit_threads(cfg["runtime"]["torch_threads"], uses_torch)
     return setup_logging(name, cfg["runtime"]["log_level"])
 
 

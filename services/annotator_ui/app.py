@@ -19,12 +19,11 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from shared.bus import open_session
-from shared.logs import setup_logging
 from shared.protocol import Keys
 from services.annotator_ui.publisher import Publisher, Redelivery, ZenohPublisher
 from services.annotator_ui.routers import ROUTERS, STATIC, LiveSettings
 from services.base.store import Store
-from services.runtime import stop_event
+from services.runtime import start_service, stop_event
 
 log = logging.getLogger("ui")
 
@@ -63,7 +62,7 @@ def create_app(store: Store, publisher: Publisher, settings: LiveSettings | None
 
 
 def main(cfg) -> int:
-    setup_logging("ui", cfg["runtime"]["log_level"])
+    start_service("ui", cfg, uses_torch=False)
     stop = stop_event()  # uvicorn re-raises the signal that stopped it: then it only sets this event
     keys, ui = Keys(cfg["bus"]["prefix"]), cfg["ui"]
     settings = LiveSettings(poll_s=ui["live_poll_s"], status_period_s=cfg["runtime"]["status_period_s"],

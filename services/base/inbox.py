@@ -15,7 +15,6 @@ import time
 import zenoh
 
 from shared.bus import Mailbox, open_session, put, subscribe
-from shared.logs import setup_logging
 from shared.protocol import Keys, ProtocolError, Scene, SceneAck, Status, check_id, decode
 from services.base.store import Store
 
@@ -23,7 +22,7 @@ try:  # the trainer's own status message (detector issue); without it, trainers 
     from shared.protocol import TrainerStatus
 except ImportError:  # pragma: no cover
     TrainerStatus = None
-from services.runtime import stop_event
+from services.runtime import start_service, stop_event
 
 log = logging.getLogger("inbox")
 
@@ -230,5 +229,5 @@ def run(cfg, stop) -> int:
 
 
 def main(cfg) -> int:
-    setup_logging("inbox", cfg["runtime"]["log_level"])
+    start_service("inbox", cfg, uses_torch=False)
     return run(cfg, stop_event())

@@ -19,7 +19,7 @@ def encode_jpeg(img, quality: int) -> bytes:
 
 
 def main(cfg, replay_factory=None) -> int:
-    log = start_service("camera", cfg)
+    log = start_service("camera", cfg, uses_torch=False)
     stop = stop_event()
     cam, robot, keys = cfg["camera"], cfg["bus"]["robot_id"], Keys(cfg["bus"]["prefix"])
     period = 1.0 / cam["fps"] if cam["fps"] > 0 else 0.0
