@@ -1,0 +1,157 @@
+"""docker-compose.yml against the native topology (this machine has no Docker engine).
+
+Every command must be a real ``airint`` subcommand with valid flags; every endpoint a service
+dials must be one that another service listens on, on a network they share; robot and base
+sides must meet only through a link service; ports and ids must agree with the native defaults.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+from services.cli import build_parser
+from shared.config import load_config
+
+REPO = Path(__file__).resolve().parent.parent
+COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
+SERVICES = COMPOSE["services"]
+ROBOT_KINDS = {"router-robot", "camera", "filter", "detector"}
+BASE_KINDS = {"router-base", "inbox", "trainer", "ui"}
+
+
+def flag(cmd: list[str], name: str) -> str | None:
+    return cmd[cmd.index(name) + 1] if name in cmd else None
+
+
+def kind(cmd: list[str]) -> str:
+    """What a command runs: camera, filter, ..., router-robot, router-base, link."""
+    words = cmd[1:3]
+    if words[:2] == ["link", "router"]:
+        return f"router-{flag(cmd, '--side')}"
+    if words[0] == "link":
+        return "link"
+    return words[1] if words[0] in ("robot", "base") else words[0]
+
+
+def parse(cmd: list[str]):
+    assert cmd[0] == "airint", cmd
+    try:
+        return build_parser().parse_args(cmd[1:])
+    except SystemExit as e:  # argparse exits on an unknown command or flag
+        pytest.fail(f"not a valid airint command line: {' '.join(cmd)} (exit {e.code})")
+
+
+@pytest.mark.parametrize("name", sorted(SERVICES))
+def test_every_command_is_a_real_subcommand(name):
+    svc = SERVICES[name]
+    parse(svc["command"])
+    health = svc.get("healthcheck", {}).get("test", [])
+    if len(health) > 1 and health[1] == "airint":
+        parse(health[1:])
+
+
+def test_every_service_has_image_restart_and_healthcheck():
+    for name, svc in SERVICES.items():
+        assert svc.get("build") == "." and svc.get("image"), name
+        assert svc.get("restart") == "unless-stopped", name
+        assert svc.get("healthcheck", {}).get("test"), f"{name} has no healthcheck"
+
+
+def test_the_default_run_has_every_native_process():
+    default = {kind(s["command"]) for s in SERVICES.values() if not s.get("profiles")}
+    assert default == ROBOT_KINDS | BASE_KINDS | {"link"}
+
+
+def test_robot_and_base_meet_only_through_a_link():
+    nets = {name: set(s["networks"]) for name, s in SERVICES.items()}
+    declared = COMPOSE["networks"]
+    robot_nets = {n for n in declared if n.startswith("robot")}
+    for name, s in SERVICES.items():
+        k = kind(s["command"])
+        if k in ROBOT_KINDS:
+            assert len(nets[name]) == 1 and nets[name] <= robot_nets, name
+        elif k in BASE_KINDS:
+            assert nets[name] == {"base"}, name
+        else:
+            assert k == "link" and len(nets[name] & robot_nets) == 1 and "base" in nets[name], name
+    for n in robot_nets:
+        assert declared[n].get("internal") is True, f"network {n} must be internal: no way out but the link"
+
+
+def _listeners():
+    """(host service, port) -> networks, from every --listen/--link a service binds."""
+    out = {}
+    for name, s in SERVICES.items():
+        cmd = s["command"]
+        binds = []
+        if "--listen" in cmd:
+            binds.append(flag(cmd, "--listen"))
+        if kind(cmd) == "router-base":
+            binds.append(flag(cmd, "--link"))
+        for b in binds:
+            host, port = re.sub(r"^\w+/", "", b).rsplit(":", 1)
+            assert host == "0.0.0.0", f"{name} must listen on all interfaces in a container: {b}"
+            out[(name, int(port))] = set(s["networks"])
+    return out
+
+
+def test_every_dialled_endpoint_is_listened_on_a_shared_network():
+    listeners = _listeners()
+    for name, s in SERVICES.items():
+        cmd = s["command"]
+        dials = [flag(cmd, "--connect"), flag(cmd, "--upstream")]
+        if kind(cmd) == "router-robot":
+            dials.append(flag(cmd, "--link"))
+        for d in filter(None, dials):
+            host, port = re.sub(r"^\w+/", "", d).rsplit(":", 1)
+            assert (host, int(port)) in listeners, f"{name} dials {d}: nobody listens there"
+            assert listeners[host, int(port)] & set(s["networks"]), f"{name} cannot reach {d}: no shared network"
+
+
+def test_ports_and_keys_agree_with_the_native_defaults():
+    cfg = load_config(env={})
+    port = lambda endpoint: int(endpoint.rsplit(":", 1)[1])  # noqa: E731
+    native = {"router-robot": port(cfg["zenoh"]["router_listen"][0]), "link": port(cfg["link"]["relay_listen"]),
+              "router-base": port(cfg["link"]["base_router_listen"])}
+    for s in SERVICES.values():
+        cmd = s["command"]
+        k = kind(cmd)
+        if k in native:
+            assert port(flag(cmd, "--listen")) == native[k], cmd
+        if k == "router-base":
+            assert port(flag(cmd, "--link")) == port(cfg["link"]["base_link_listen"])
+        assert "--prefix" not in cmd or flag(cmd, "--prefix") == cfg["bus"]["prefix"]
+    ui = SERVICES["ui"]
+    assert ui["ports"] == [f"127.0.0.1:{cfg['ui']['port']}:{flag(ui['command'], '--port')}"]
+
+
+def test_each_robot_keeps_one_id_on_its_own_network():
+    ids = {}
+    for name, s in SERVICES.items():
+        cmd = s["command"]
+        if kind(cmd) in ROBOT_KINDS - {"router-robot"}:
+            (net,) = s["networks"]
+            ids.setdefault(net, set()).add(flag(cmd, "--robot-id"))
+    assert all(len(v) == 1 for v in ids.values()), ids
+    assert len({next(iter(v)) for v in ids.values()}) == len(ids), "two robots share an id"
+
+
+def test_no_volume_is_shared_across_the_link():
+    def named(s):
+        return {v.split(":")[0] for v in s.get("volumes", []) if not v.startswith((".", "$", "/"))} - {"model-cache"}
+    sides = {}
+    for name, s in SERVICES.items():
+        side = "base" if "base" in s["networks"] and kind(s["command"]) != "link" else s["networks"][0]
+        for v in named(s):
+            sides.setdefault(v, set()).add(side)
+    assert all(len(v) == 1 for v in sides.values()), sides
+
+
+def test_dockerfile_matches_the_pins():
+    text = (REPO / "Dockerfile").read_text()
+    assert text.startswith("#") and "FROM python:3.11-slim" in text
+    assert "torch==2.14.1" in text and "torchvision==0.29.1" in text
+    assert "airint fetch-weights" in text
