@@ -1,5 +1,5 @@
 # The README's two commands are `make run` and `make test`; both set up first (idempotent).
-.PHONY: setup run test bench clean
+.PHONY: setup run test bench clean base-model
 
 setup:
 	@bash scripts/setup.sh
@@ -15,3 +15,7 @@ bench: setup
 
 clean:
 	rm -rf var test-artifacts .pytest_cache
+
+# Retrain the committed base detector (models/base/aquarium-mnv2.pt + MODEL_CARD.md); ~30 min on 2 CPU threads.
+base-model: setup
+	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --iters 1800 --batch 4 --lr 0.01 --threads 2

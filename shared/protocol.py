@@ -83,6 +83,17 @@ class Keys:
     def annotation(self) -> str:
         return f"{self.prefix}/base/annotation"
 
+    # detector weight sync and detections (detector issue)
+    def head(self) -> str:
+        """The trainer's last layer (put on change, and answered as a query)."""
+        return f"{self.prefix}/model/head"
+
+    def detections(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/detections"
+
+    def trainer_status(self) -> str:
+        return f"{self.prefix}/base/trainer/status"
+
     # liveliness tokens
     def alive(self, robot: str, service: str) -> str:
         return f"{self.prefix}/alive/{robot}/{service}"
@@ -186,6 +197,52 @@ def _check_counters(name: str, v: Any) -> dict:
     return out
 
 
+MAX_SLOTS = 1024
+MAX_HEAD_TENSOR_BYTES = 4 * 1024 * 1024  # a head of 20 classes is ~0.15 MB; growth has room
+TENSOR_DTYPES = {"float16": 2, "float32": 4, "bool": 1, "int64": 8}
+
+
+def _check_names(name: str, v: Any) -> list:
+    """A list of short strings (class names in slot order; ``""`` marks an unused slot)."""
+    if not isinstance(v, (list, tuple)):
+        raise ProtocolError(f"{name}: expected a list, got {type(v).__name__}")
+    if len(v) > MAX_SLOTS:
+        raise ProtocolError(f"{name}: {len(v)} entries, at most {MAX_SLOTS} allowed")
+    return [_check_str(f"{name}[{i}]", x, 64) for i, x in enumerate(v)]
+
+
+def _check_tensors(name: str, v: Any) -> dict:
+    """``{tensor name: {dtype, shape, data}}`` with data of exactly prod(shape) * itemsize bytes."""
+    if not isinstance(v, dict) or not v:
+        raise ProtocolError(f"{name}: expected a non-empty map of tensors")
+    if len(v) > 64:
+        raise ProtocolError(f"{name}: {len(v)} tensors, at most 64 allowed")
+    out, total = {}, 0
+    for k, t in v.items():
+        _check_str(f"{name} key", k, 64)
+        where = f"{name}.{k}"
+        if not isinstance(t, dict):
+            raise ProtocolError(f"{where}: expected a map with dtype, shape, data")
+        dtype = t.get("dtype")
+        if dtype not in TENSOR_DTYPES:
+            raise ProtocolError(f"{where}.dtype: {dtype!r} not one of {sorted(TENSOR_DTYPES)}")
+        shape = t.get("shape")
+        if not isinstance(shape, (list, tuple)) or len(shape) > 4:
+            raise ProtocolError(f"{where}.shape: expected a list of at most 4 sizes")
+        shape = [_check_int(f"{where}.shape[{i}]", s, 0, 1 << 24) for i, s in enumerate(shape)]
+        data = t.get("data")
+        if not isinstance(data, (bytes, bytearray)):
+            raise ProtocolError(f"{where}.data: expected bytes, got {type(data).__name__}")
+        n = TENSOR_DTYPES[dtype] * math.prod(shape)
+        if len(data) != n:
+            raise ProtocolError(f"{where}.data: {len(data)} bytes, shape {shape} of {dtype} needs {n}")
+        total += n
+        if total > MAX_HEAD_TENSOR_BYTES:
+            raise ProtocolError(f"{name}: more than {MAX_HEAD_TENSOR_BYTES} bytes of tensors")
+        out[k] = {"dtype": dtype, "shape": shape, "data": bytes(data)}
+    return out
+
+
 _CHECKERS = {
     "robot": check_robot_id,
     "id": check_id,
@@ -195,6 +252,8 @@ _CHECKERS = {
     "jpeg": _check_jpeg,
     "boxes": _check_boxes,
     "counters": _check_counters,
+    "names": _check_names,
+    "tensors": _check_tensors,
 }
 
 
@@ -329,7 +388,77 @@ class Annotation(Message):
                 raise ProtocolError(f"boxes[{i}].box: {b['box']} is not inside the {self.width}x{self.height} image")
 
 
-MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Frame, Scene, SceneAck, Feedback, Status, Annotation)}
+@dataclass(frozen=True)
+class HeadUpdate(Message):
+    """``{p}/model/head``: the detector's last layer (cosine weights + box regression).
+
+    ``version`` is monotonic per trainer; ``model_id`` is the hash of the frozen model the head
+    belongs to (a robot with another model refuses it); ``slot_names`` are the class names in
+    slot order (slot 0 background, ``""`` = unused); ``checksum`` is the sha256 of the header and
+    tensor bytes (:func:`shared.headsync.head_checksum`).
+    """
+
+    TYPE: ClassVar[str] = "head"
+    SPEC: ClassVar[dict[str, str]] = {"version": "int", "model_id": "id", "slot_names": "names", "scale": "float",
+                                      "tensors": "tensors", "checksum": "str", "stamp": "float", "iteration": "int"}
+    version: int
+    model_id: str
+    slot_names: list
+    scale: float
+    tensors: dict
+    checksum: str
+    stamp: float
+    iteration: int = 0
+
+    def validate(self) -> None:
+        if self.version < 1:
+            raise ProtocolError("version: must be >= 1")
+        if not self.slot_names or self.slot_names[0] != "__background__":
+            raise ProtocolError("slot_names: slot 0 must be '__background__'")
+
+
+@dataclass(frozen=True)
+class Detections(Message):
+    """``{p}/{robot}/detections``: the onboard detector's boxes on frame ``seq`` (frame pixels)."""
+
+    TYPE: ClassVar[str] = "detections"
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "stamp": "float", "boxes": "boxes",
+                                      "head_version": "int", "model_id": "str", "width": "int", "height": "int",
+                                      "latency_s": "float", "informed": "names"}
+    robot: str
+    seq: int
+    stamp: float
+    boxes: list
+    head_version: int = 0
+    model_id: str = ""
+    width: int = 0
+    height: int = 0
+    latency_s: float = 0.0          # frame stamp -> detections published
+    informed: list = field(default_factory=list)  # human-informed (not base) classes of the head
+
+
+@dataclass(frozen=True)
+class TrainerStatus(Message):
+    """``{p}/base/trainer/status``: the trainer's progress for the UI."""
+
+    TYPE: ClassVar[str] = "trainer_status"
+    SPEC: ClassVar[dict[str, str]] = {"stamp": "float", "state": "str", "iteration": "int", "loss": "float",
+                                      "head_version": "int", "model_id": "str", "classes": "counters",
+                                      "pool_images": "int", "it_per_s": "float", "annotations": "int"}
+    stamp: float
+    state: str                      # idle | imprinting | training
+    iteration: int = 0
+    loss: float = 0.0
+    head_version: int = 0
+    model_id: str = ""
+    classes: dict = field(default_factory=dict)  # class name -> shots (boxes) in the pool
+    pool_images: int = 0
+    it_per_s: float = 0.0
+    annotations: int = 0
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Frame, Scene, SceneAck, Feedback, Status, Annotation,
+                                                                HeadUpdate, Detections, TrainerStatus)}
 
 
 def encode(msg: Message) -> bytes:

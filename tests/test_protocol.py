@@ -32,7 +32,8 @@ def test_round_trip(msg):
 
 
 def test_every_type_is_registered():
-    assert set(MESSAGE_TYPES) == {"frame", "scene", "scene_ack", "feedback", "status", "annotation"}
+    assert set(MESSAGE_TYPES) == {"frame", "scene", "scene_ack", "feedback", "status", "annotation",
+                                  "head", "detections", "trainer_status"}
 
 
 def wire(msg, **changes):

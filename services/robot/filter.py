@@ -17,7 +17,7 @@ import torch
 
 from shared.bus import LatestSlot, Mailbox, RateMeter, open_session, put, subscribe
 from shared.interest import InterestScorer
-from shared.protocol import Feedback, Frame, Keys, ProtocolError, Scene, SceneAck, decode
+from shared.protocol import Detections, Feedback, Frame, Keys, ProtocolError, Scene, SceneAck, decode
 from shared.selection import make_selector
 from services.robot.outbox import Outbox, PendingScene
 from services.runtime import StatusReporter, start_service, stop_event
@@ -57,6 +57,31 @@ class RobotFilter:
         self.last_score = 0.0
         if memory_path and memory_path.exists():
             self._load_memory(memory_path)
+        d = cfg["detector"]  # fusion with the onboard detector (detector issue)
+        self.fuse, self.fuse_thresh, self.fuse_max_lag = d["fuse"], d["fuse_thresh"], d["fuse_max_lag_frames"]
+        self.recent_detections: dict[int, Detections] = {}  # frame seq -> detections
+        # optional per-frame score log for `airint eval mission`: "frame_seq memory_score fused_score"
+        self.scores_log = open(f["scores_log"], "a", buffering=1) if f.get("scores_log") else None
+
+    def on_detections(self, key: str, payload: bytes) -> None:
+        try:
+            det = decode(Detections, payload)
+        except ProtocolError as e:
+            self.bad.reject("detections", key, e)
+            return
+        if det.robot == self.robot:
+            self.recent_detections[det.seq] = det
+            for old in sorted(self.recent_detections)[:-4 * self.fuse_max_lag - 1]:
+                del self.recent_detections[old]
+
+    def informed_detection(self, frame_seq: int) -> tuple[float, list, int]:
+        """Best confidence of a human-informed class on this frame (or one at most max-lag older)."""
+        near = [d for s, d in self.recent_detections.items() if 0 <= frame_seq - s <= self.fuse_max_lag]
+        if not self.fuse or not near:
+            return 0.0, [], 0
+        det = max(near, key=lambda d: d.seq)
+        boxes = [b for b in det.boxes if b["label"] in det.informed]
+        return max((b["score"] for b in boxes), default=0.0), boxes, det.head_version
 
     def _load_memory(self, path: Path) -> None:
         try:
@@ -84,11 +109,17 @@ class RobotFilter:
         scored = self.scorer.score(img)
         self.frames_scored += 1
         self.last_score = scored.score
-        if not self.select(scored.score):
+        by_memory = self.select(scored.score)
+        confidence, boxes, head_version = self.informed_detection(frame.seq)
+        by_detector = confidence >= self.fuse_thresh
+        if self.scores_log:
+            self.scores_log.write(f"{frame.seq} {scored.score:.6f} {max(scored.score, confidence):.6f}\n")
+        if not (by_memory or by_detector):
             return None
+        source = "memory+detector" if by_memory and by_detector else "memory" if by_memory else "detector"
         seq = self.outbox.next_seq()
-        self.outbox.add(PendingScene(seq, frame.seq, frame.stamp, scored.score, scored.raw, "memory",
-                                     frame.width, frame.height, frame.jpeg, [], 0))
+        self.outbox.add(PendingScene(seq, frame.seq, frame.stamp, max(scored.score, confidence), scored.raw, source,
+                                     frame.width, frame.height, frame.jpeg, boxes, head_version))
         self.outbox.keep_features(seq, scored.features)
         return seq
 
@@ -155,16 +186,19 @@ def main(cfg) -> int:
         from services.robot.sources import image_folder
         log_.info("prefilled memory with %d scenes", scorer.prefill(image_folder(Path(cfg["memory"]["prefill"]))))
     log_.info("outbox holds %d scenes from before", len(outbox))
-    frames, control = LatestSlot(), Mailbox()
+    frames, control, detections = LatestSlot(), Mailbox(), Mailbox(1000)
     with open_session(cfg["zenoh"]) as session:
         subs = [subscribe(session, keys.frame(robot), frames),
                 subscribe(session, keys.scene_ack(robot), control),
-                subscribe(session, keys.feedback(robot), control)]
+                subscribe(session, keys.feedback(robot), control),
+                subscribe(session, keys.detections(robot), detections)]
         token = session.liveliness().declare_token(keys.alive(robot, "filter"))
         status = StatusReporter(session, keys, robot, "filter", cfg["runtime"]["status_period_s"])
         meter, last_snapshot = RateMeter(), time.monotonic()
         log_.info("scoring frames of %s (memory N=%d)", keys.frame(robot), scorer.memory.n)
         while not stop.is_set():
+            for key, payload in detections.drain():
+                core.on_detections(key, payload)
             for key, payload in control.drain():
                 (core.on_ack if key.endswith("scene-ack") else core.on_feedback)(key, payload)
             item = frames.take(timeout=0.05)

@@ -1,0 +1,255 @@
+"""``airint base trainer``: learn the operator's classes from their boxes and push the head to robots.
+
+An annotation on ``{p}/base/annotation`` is applied once (by id): its image's frozen-part outputs
+are cached, a class never seen before is imprinted at once and the head published at once
+(instant class); then the last layer is fine-tuned on the pool (weighted mixture: annotated
+images ``r`` times as often as the base K-shot images) and published every ``head_period_s``
+while it changes. The head key is also a queryable, so a robot that (re)starts pulls the latest.
+The pool is durable: annotations are kept in ``{state_dir}/trainer/``, together with the head
+version, and replayed on restart (the UI also re-sends stored annotations when our liveliness
+token appears; ids make that harmless).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import zenoh
+
+from shared.bus import Mailbox, RateMeter, declare_publisher, open_session, subscribe
+from shared.detdata import load_split
+from shared.detector import last_layer, load_checkpoint, model_id, read_bgr
+from shared.fewshot import FineTuner, WeightedMixtureSampler, cache_image, imprint, k_shot_images
+from shared.headsync import head_message
+from shared.paths import REPO_ROOT, aquarium_dir
+from shared.protocol import Annotation, Keys, ProtocolError, TrainerStatus, decode
+from services.runtime import start_service, stop_event
+
+log = logging.getLogger("trainer")
+DEFAULT_CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+
+
+class TrainerCore:
+    """The trainer's logic, free of Zenoh: feed it annotations, step it, ask it for heads."""
+
+    def __init__(self, model, state_dir: Path | None, image_root: Path, ratio: float = 3.0, lr: float = 0.01,
+                 batch: int = 4, idle_after_iters: int = 10000, head_dtype: str = "float16", seed: int = 0):
+        self.model = model.eval()
+        self.model_id = model_id(model)
+        self.base_classes = last_layer(model).class_names
+        self.predictor = last_layer(model)
+        self.image_root = Path(image_root)
+        self.ft = FineTuner(self.predictor, lr=lr, seed=seed)
+        self.sampler = WeightedMixtureSampler(ratio=ratio, seed=seed)
+        self.batch, self.idle_after_iters, self.head_dtype = batch, idle_after_iters, head_dtype
+        self.state_dir = Path(state_dir) if state_dir else None
+        self.applied: set[str] = set()
+        self.shots: dict[str, int] = {}
+        self.version = 0
+        self.iters_since_change = 0
+        self.changed_since_publish = False
+        self.rejected = self.annotations = 0
+        self.state = "idle"
+        if self.state_dir:
+            (self.state_dir / "annotations").mkdir(parents=True, exist_ok=True)
+            meta = self.state_dir / "head.json"
+            if meta.exists():
+                saved = json.loads(meta.read_text())
+                if saved.get("model_id") == self.model_id:
+                    self.version = int(saved.get("version", 0))
+
+    # -- pool ----------------------------------------------------------------------------------
+    def add_base_images(self, images, shots: int, seed: int = 0) -> int:
+        """The base classes' K-shot set (kept in every minibatch mixture against forgetting)."""
+        n = 0
+        for c in self.base_classes:
+            for i, idx in k_shot_images(images, c, shots, seed):
+                im = images[i]
+                key = f"base:{i}:{c}"
+                self.ft.add(cache_image(self.model, read_bgr(im.path), im.boxes[idx], [im.labels[j] for j in idx],
+                                        key=key, kind="base"))
+                self.sampler.add(key, "base")
+                n += 1
+        return n
+
+    def restore(self) -> int:
+        """Replay the stored annotations (restart): the pool comes back, the version goes on."""
+        if not self.state_dir:
+            return 0
+        n = 0
+        for p in sorted((self.state_dir / "annotations").glob("*.msgpack"), key=lambda p: p.stat().st_mtime):
+            n += self.on_annotation(str(p), p.read_bytes(), store=False) is not None
+        return n
+
+    def on_annotation(self, key: str, payload: bytes, store: bool = True) -> list[str] | None:
+        """Apply an annotation once; returns the classes it imprinted (publish now if any), or None."""
+        try:
+            ann = decode(Annotation, payload)
+        except ProtocolError as e:
+            self.rejected += 1
+            log.warning("annotation on %s rejected: %s", key, e)
+            return None
+        if ann.id in self.applied:
+            return None
+        path = Path(ann.image)
+        path = path if path.is_absolute() else self.image_root / path
+        try:
+            img = read_bgr(path)
+        except (ValueError, OSError) as e:
+            self.rejected += 1
+            log.warning("annotation %s: image %s not readable (%s); ignored", ann.id, path, e)
+            return None
+        if (img.shape[1], img.shape[0]) != (ann.width, ann.height):
+            log.warning("annotation %s: image is %dx%d, annotation says %dx%d; boxes scaled", ann.id,
+                        img.shape[1], img.shape[0], ann.width, ann.height)
+        sx, sy = img.shape[1] / ann.width, img.shape[0] / ann.height
+        boxes = [[b["box"][0] * sx, b["box"][1] * sy, b["box"][2] * sx, b["box"][3] * sy] for b in ann.boxes]
+        labels = [b["label"] for b in ann.boxes]
+        import numpy as np
+        cache = cache_image(self.model, img, np.asarray(boxes, np.float32).reshape(-1, 4), labels,
+                            key=f"ann:{ann.id}", kind="novel")
+        self.state = "imprinting"
+        imprinted = []
+        for lab in sorted(set(labels)):
+            if self.predictor.slot_of(lab) is None:
+                imprint(self.predictor, lab, cache.gt_features(lab))  # grows the layer when full
+                imprinted.append(lab)
+            self.shots[lab] = self.shots.get(lab, 0) + labels.count(lab)
+        self.ft.add(cache)
+        self.sampler.add(cache.key, "novel")
+        self.applied.add(ann.id)
+        self.annotations += 1
+        self.iters_since_change = 0
+        self.changed_since_publish = True
+        if store and self.state_dir:
+            safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in ann.id)[:120]
+            tmp = self.state_dir / "annotations" / f".{safe}.tmp"
+            tmp.write_bytes(payload)
+            tmp.replace(self.state_dir / "annotations" / f"{safe}.msgpack")
+        log.info("annotation %s: %d boxes %s%s", ann.id, len(labels), sorted(set(labels)),
+                 f"; imprinted {imprinted}" if imprinted else "")
+        return imprinted
+
+    # -- fine-tuning -------------------------------------------------------------------------------
+    def wants_training(self) -> bool:
+        return bool(self.sampler.novel) and self.iters_since_change < self.idle_after_iters
+
+    def train(self, seconds: float = 0.1) -> int:
+        """Fine-tune for about ``seconds``; returns iterations done."""
+        n, end = 0, time.perf_counter() + seconds
+        self.state = "training"
+        while time.perf_counter() < end and self.wants_training():
+            self.ft.step(self.sampler.sample(self.batch))
+            self.iters_since_change += 1
+            self.changed_since_publish = True
+            n += 1
+        if not self.wants_training():
+            self.state = "idle"
+        return n
+
+    # -- heads -------------------------------------------------------------------------------------
+    def next_head(self) -> bytes:
+        """The current last layer as the next head version (encoded HeadUpdate); persists the version."""
+        self.version += 1
+        msg = head_message(self.predictor, self.version, self.model_id, self.head_dtype, self.ft.iteration)
+        payload = msg.encode()
+        self.changed_since_publish = False
+        if self.state_dir:
+            tmp = self.state_dir / "head.json.tmp"
+            tmp.write_text(json.dumps({"version": self.version, "model_id": self.model_id}))
+            tmp.replace(self.state_dir / "head.json")
+            (self.state_dir / "head.msgpack.tmp").write_bytes(payload)
+            (self.state_dir / "head.msgpack.tmp").replace(self.state_dir / "head.msgpack")
+        return payload
+
+    def status(self, it_per_s: float = 0.0) -> TrainerStatus:
+        loss = self.ft.last_loss
+        return TrainerStatus(stamp=time.time(), state=self.state, iteration=self.ft.iteration,
+                             loss=float(loss) if loss == loss else 0.0, head_version=self.version,
+                             model_id=self.model_id, classes={k: float(v) for k, v in self.shots.items()},
+                             pool_images=len(self.ft.pool), it_per_s=float(it_per_s), annotations=self.annotations)
+
+
+def _section(cfg, name: str) -> dict:
+    try:
+        return cfg[name]
+    except KeyError:
+        return {}
+
+
+def core_from_config(cfg) -> TrainerCore:
+    t = cfg["trainer"]
+    model = load_checkpoint(t["checkpoint"] or DEFAULT_CHECKPOINT, cfg["backbone"]["weights"])
+    image_root = t["image_root"] or _section(cfg, "base").get("data_dir") or "var/base"
+    state = Path(cfg["runtime"]["state_dir"]) / "trainer"
+    core = TrainerCore(model, state, Path(image_root), t["ratio"], t["lr"], t["batch"], t["idle_after_iters"],
+                       t["head_dtype"])
+    dataset = t["base_dataset"] or (str(aquarium_dir()) if aquarium_dir().exists() else "")
+    if dataset and t["base_shots"] > 0:
+        images, _ = load_split(dataset, t["base_splits"], keep=core.base_classes)
+        log.info("base pool: %d images (%d-shot per base class)", core.add_base_images(images, t["base_shots"]),
+                 t["base_shots"])
+    return core
+
+
+def run(cfg, stop, core: TrainerCore | None = None) -> int:
+    """The trainer until ``stop`` is set (tests pass their own event and core)."""
+    keys, t = Keys(cfg["bus"]["prefix"]), cfg["trainer"]
+    core = core or core_from_config(cfg)
+    latest = {"head": None}
+    if core.state_dir and (core.state_dir / "head.msgpack").exists() and core.version:
+        latest["head"] = (core.state_dir / "head.msgpack").read_bytes()
+    restored = core.restore()
+    if restored:
+        latest["head"] = core.next_head()
+        log.info("restored %d annotations; head version %d", restored, core.version)
+    annotations = Mailbox()
+
+    def on_query(query: zenoh.Query) -> None:  # reply with bytes we already hold: never blocks
+        if latest["head"] is not None:
+            query.reply(keys.head(), latest["head"])
+
+    with open_session(cfg["zenoh"]) as session:
+        sub = subscribe(session, keys.annotation(), annotations)
+        queryable = session.declare_queryable(keys.head(), on_query)
+        head_pub = declare_publisher(session, keys.head(), "weights")
+        status_pub = declare_publisher(session, keys.trainer_status(), "status")
+        token = session.liveliness().declare_token(keys.alive("base", "trainer"))
+        if latest["head"] is not None:
+            head_pub.put(latest["head"])
+        log.info("model %s; listening on %s; head on %s", core.model_id, keys.annotation(), keys.head())
+        meter, last_pub, last_status = RateMeter(), time.monotonic(), 0.0
+        while not stop.is_set():
+            for key, payload in annotations.drain():
+                if core.on_annotation(key, payload):  # a new class: publish its imprinted head at once
+                    latest["head"] = core.next_head()
+                    head_pub.put(latest["head"])
+                    last_pub = time.monotonic()
+                    log.info("head v%d published (imprint)", core.version)
+            if core.wants_training():
+                for _ in range(core.train(0.1)):
+                    meter.tick()
+            else:
+                annotations.wait(0.1)
+            now = time.monotonic()
+            if core.changed_since_publish and now - last_pub >= t["head_period_s"]:
+                latest["head"] = core.next_head()
+                head_pub.put(latest["head"])
+                last_pub = now
+                log.info("head v%d published (iteration %d, loss %.3f)", core.version, core.ft.iteration,
+                         core.ft.last_loss)
+            if now - last_status >= t["status_period_s"]:
+                status_pub.put(core.status(meter.rate()).encode())
+                last_status = now
+        token.undeclare()
+        queryable.undeclare()
+        sub.undeclare()
+    log.info("stopped at head version %d", core.version)
+    return 0
+
+
+def main(cfg) -> int:
+    start_service("trainer", cfg)
+    return run(cfg, stop_event())

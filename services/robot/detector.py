@@ -1,0 +1,138 @@
+"""``airint robot detector``: the robot's mirror of the base detector, following the trainer's head.
+
+Base checkpoint + the latest head, one thread, latest frame only (never a backlog). A head from
+``{p}/model/head`` is applied between frames, whole, and only if its model id is ours and its
+version is newer; otherwise the reason is logged. At start (and on every reconnect of the
+trainer) the head key is queried so the robot does not wait for the next periodic put.
+Detections go to ``{p}/{robot}/detections``.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import cv2
+import numpy as np
+import zenoh
+
+from shared.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, subscribe
+from shared.detector import detect, last_layer, load_checkpoint, model_id
+from shared.headsync import HeadRejected, apply_head
+from shared.protocol import Detections, Frame, HeadUpdate, Keys, ProtocolError, decode
+from services.runtime import StatusReporter, start_service, stop_event
+
+log = logging.getLogger("detector")
+
+
+class OnboardDetector:
+    """The detector's logic, free of Zenoh: heads in, frames in, Detections out."""
+
+    def __init__(self, model, robot: str, score_thresh: float = 0.5):
+        self.model = model.eval()
+        self.robot = robot
+        self.model_id = model_id(model)
+        self.base_classes = set(last_layer(model).class_names)
+        self.score_thresh = score_thresh
+        self.head_version = 0
+        self.frames = self.heads_applied = self.heads_rejected = self.bad = 0
+        self.last_reject = ""
+
+    @property
+    def informed(self) -> list[str]:
+        """Classes the operator taught (in the head, not in the base model)."""
+        return [c for c in last_layer(self.model).class_names if c not in self.base_classes]
+
+    def on_head(self, key: str, payload: bytes) -> bool:
+        try:
+            msg = decode(HeadUpdate, payload)
+            apply_head(self.model, msg, self.model_id, self.head_version)
+        except (ProtocolError, HeadRejected) as e:
+            self.heads_rejected += 1
+            if str(e) != self.last_reject:  # the same stale head arrives on every query: log once
+                log.info("head on %s not applied: %s", key, e)
+            self.last_reject = str(e)
+            return False
+        self.head_version = msg.version
+        self.heads_applied += 1
+        log.info("head v%d applied: classes %s", msg.version, last_layer(self.model).class_names)
+        return True
+
+    def on_frame(self, key: str, payload: bytes) -> Detections | None:
+        try:
+            frame = decode(Frame, payload)
+            img = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
+            if img is None:
+                raise ProtocolError("jpeg: cannot be decoded as an image")
+        except ProtocolError as e:
+            self.bad += 1
+            log.warning("frame on %s rejected: %s", key, e)
+            return None
+        dets = detect(self.model, img, self.score_thresh)
+        self.frames += 1
+        h, w = img.shape[:2]
+        boxes = []
+        for d in dets[:100]:
+            x1, y1, x2, y2 = (min(max(c, 0.0), float(lim)) for c, lim in zip(d.box, (w, h, w, h)))
+            if x2 > x1 and y2 > y1:
+                boxes.append({"box": [x1, y1, x2, y2], "label": d.label, "score": d.score})
+        return Detections(self.robot, frame.seq, time.time(), boxes, self.head_version, self.model_id, w, h,
+                          max(0.0, time.time() - frame.stamp), self.informed)
+
+    def counters(self) -> dict:
+        return {"frames_detected": self.frames, "head_version": self.head_version,
+                "heads_applied": self.heads_applied, "heads_rejected": self.heads_rejected,
+                "bad_messages": self.bad, "model_id": self.model_id}
+
+
+def core_from_config(cfg) -> OnboardDetector:
+    from services.base.trainer import DEFAULT_CHECKPOINT
+
+    model = load_checkpoint(cfg["detector"]["checkpoint"] or DEFAULT_CHECKPOINT, cfg["backbone"]["weights"])
+    return OnboardDetector(model, cfg["bus"]["robot_id"], cfg["detector"]["score_thresh"])
+
+
+def run(cfg, stop, core: OnboardDetector | None = None) -> int:
+    robot, keys = cfg["bus"]["robot_id"], Keys(cfg["bus"]["prefix"])
+    core = core or core_from_config(cfg)
+    frames, heads, trainer_up = LatestSlot(), Mailbox(100), Mailbox(100)
+
+    def on_reply(reply: zenoh.Reply) -> None:  # copy and return
+        if reply.ok is not None:
+            heads.offer(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            trainer_up.offer(str(sample.key_expr), b"")
+
+    with open_session(cfg["zenoh"]) as session:
+        subs = [subscribe(session, keys.frame(robot), frames), subscribe(session, keys.head(), heads),
+                session.liveliness().declare_subscriber(keys.alive("base", "trainer"), on_token, history=True)]
+        pub = declare_publisher(session, keys.detections(robot), "status")
+        token = session.liveliness().declare_token(keys.alive(robot, "detector"))
+        status = StatusReporter(session, keys, robot, "detector", cfg["runtime"]["status_period_s"])
+        timeout = cfg["detector"]["head_query_timeout_s"]
+        session.get(keys.head(), on_reply, timeout=timeout)
+        meter = RateMeter()
+        log.info("model %s; frames of %s; head from %s", core.model_id, keys.frame(robot), keys.head())
+        while not stop.is_set():
+            if trainer_up.drain():  # the trainer (re)appeared: pull its latest head
+                session.get(keys.head(), on_reply, timeout=timeout)
+            for key, payload in heads.drain():  # between frames: a frame never sees half a head
+                core.on_head(key, payload)
+            item = frames.take(timeout=0.05)
+            if item is not None:
+                det = core.on_frame(*item)
+                if det is not None:
+                    pub.put(det.encode())
+                    meter.tick()
+            status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced})
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+    log.info("stopped at head version %d", core.head_version)
+    return 0
+
+
+def main(cfg) -> int:
+    start_service("detector", cfg)
+    return run(cfg, stop_event())

@@ -1,0 +1,212 @@
+"""``airint train-base``: train the base detector (TFA stage 1) on the base classes of a data set.
+
+The ImageNet MobileNetV2 features are frozen, so each training image's feature cube (and that of
+its mirror image) is computed once and cached; every iteration then trains only the 1x1
+reduction, the RPN, the box head and the cosine last layer on the cached cubes. Boxes of classes
+that are not base classes are removed; their images stay, as background.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import math
+import os
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.detdata import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
+                            predict_from_cache, transformed_input)
+from shared.detector import DetectorConfig, build_detector, last_layer, model_id, read_bgr, save_checkpoint
+from shared.paths import REPO_ROOT, aquarium_dir
+
+log = logging.getLogger("airint.train_base")
+
+DEFAULT_BASE = "fish,jellyfish,penguin,shark"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", default=None, help="YOLO directory or COCO JSON (default: the aquarium set)")
+    p.add_argument("--base", default=DEFAULT_BASE, help="comma-separated base classes")
+    p.add_argument("--train-splits", default="train", help="splits to train on, comma-separated")
+    p.add_argument("--eval-splits", default="valid,test", help="splits to evaluate base AP on, comma-separated")
+    p.add_argument("--iters", type=int, default=3000, help="training iterations")
+    p.add_argument("--batch", type=int, default=8, help="images per minibatch")
+    p.add_argument("--lr", type=float, default=0.02, help="SGD learning rate (peak)")
+    p.add_argument("--input-size", type=int, default=320, help="square input size in pixels")
+    p.add_argument("--novel-capacity", type=int, default=10, help="unused slots of the last layer for novel classes (it grows beyond)")
+    p.add_argument("--max-images", type=int, default=0, help="0 = all (smoke runs: a few)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--out", default=str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"), help="checkpoint to write")
+    p.add_argument("--card", default=None, help="model card path (default: MODEL_CARD.md beside --out)")
+    p.add_argument("--log-file", default=None, help="also write progress lines here")
+    p.add_argument("--no-eval", action="store_true", help="skip the base AP evaluation")
+
+
+def build_feature_cache(model, images, flip: bool = True, log_file=None):
+    """Per (image, flip): the frozen ImageNet cube (fp16) and its boxes in transformed pixels."""
+    entries = []
+    bar = ProgressBar(len(images) * (2 if flip else 1), "feature cache", log=log_file)
+    for im in images:
+        bgr = read_bgr(im.path)
+        for fl in ((False, True) if flip else (False,)):
+            x, boxes, _ = transformed_input(model, bgr, im.boxes, flip=fl)
+            with torch.inference_mode():
+                cube = model.backbone.features(x)[0].to(torch.float16)
+            entries.append((cube, boxes.clone(), list(im.labels)))
+            bar.update()
+    bar.close()
+    return entries
+
+
+def round_to_stored_precision(model, dtype=torch.float16) -> None:
+    with torch.no_grad():
+        for k, v in model.state_dict().items():
+            if v.is_floating_point() and not k.startswith("backbone.features."):
+                v.copy_(v.to(dtype).to(v.dtype))
+
+
+def train(args) -> dict:
+    torch.set_num_threads(max(1, args.threads))
+    torch.manual_seed(args.seed)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    base = [c.strip() for c in args.base.split(",") if c.strip()]
+    dataset = args.dataset or str(aquarium_dir())
+    log_file = open(args.log_file, "a") if args.log_file else None
+    train_imgs, all_names = load_split(dataset, args.train_splits.split(","), keep=base)
+    if args.max_images:
+        train_imgs = train_imgs[: args.max_images]
+    cfg = DetectorConfig(input_size=args.input_size)
+    model = build_detector(base, args.novel_capacity, cfg, "local")
+    for p in model.backbone.features.parameters():
+        p.requires_grad_(False)
+    model.backbone.features.eval()
+    t0 = time.monotonic()
+    cache = build_feature_cache(model, train_imgs, log_file=log_file)
+    t_cache = time.monotonic() - t0
+    slot = {n: i for i, n in enumerate(last_layer(model).slot_names) if n}
+
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=1e-4)
+    warm = min(200, args.iters // 10)
+    steps = (int(args.iters * 0.7), int(args.iters * 0.9))
+
+    def lr_at(it):
+        f = 0.1 ** sum(it >= s for s in steps)
+        if it < warm:
+            f *= 0.001 + (1 - 0.001) * it / warm
+        return args.lr * f
+
+    model.train()
+    model.backbone.features.eval()
+    S = cfg.input_size
+    bar = ProgressBar(args.iters, "train-base", log=log_file)
+    order: list[int] = []
+    t1 = time.monotonic()
+    ema = None
+    for it in range(args.iters):
+        for g in opt.param_groups:
+            g["lr"] = lr_at(it)
+        if len(order) < args.batch:
+            order += random.sample(range(len(cache)), len(cache))
+        idx, order = order[: args.batch], order[args.batch:]
+        cubes = torch.stack([cache[i][0] for i in idx]).float()
+        targets = [{"boxes": cache[i][1], "labels": torch.tensor([slot[l] for l in cache[i][2]], dtype=torch.int64)}
+                   for i in idx]
+        fm = {"0": model.backbone.reduce(cubes)}
+        il = dummy_image_list(len(idx), S)
+        proposals, rpn_losses = model.rpn(il, fm, targets)
+        _, det_losses = model.roi_heads(fm, proposals, il.image_sizes, targets)
+        losses = {**rpn_losses, **det_losses}
+        loss = sum(losses.values())
+        if not math.isfinite(loss.item()):
+            raise RuntimeError(f"loss is {float(loss)} at iteration {it}: lower --lr")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        ema = float(loss) if ema is None else 0.95 * ema + 0.05 * float(loss)
+        bar.update(postfix=f"loss {ema:.3f} lr {lr_at(it):.4f}")
+    bar.close()
+    t_train = time.monotonic() - t1
+    model.eval()
+    round_to_stored_precision(model)  # evaluate and hash exactly what the checkpoint holds
+
+    result = {"base_classes": base, "dataset": str(dataset), "train_images": len(train_imgs),
+              "train_boxes": int(sum(len(i.labels) for i in train_imgs)), "iters": args.iters, "batch": args.batch,
+              "lr": args.lr, "input_size": S, "seed": args.seed, "threads": args.threads,
+              "cache_seconds": round(t_cache, 1), "train_seconds": round(t_train, 1), "final_loss": ema}
+    if not args.no_eval:
+        eval_imgs, _ = load_split(dataset, args.eval_splits.split(","), keep=base)
+        if args.max_images:
+            eval_imgs = eval_imgs[: args.max_images]
+        ec = build_eval_cache(model, eval_imgs)
+        ap = coco_ap(eval_imgs, predict_from_cache(model, ec), last_layer(model).slot_names, base)
+        result["eval_splits"] = args.eval_splits
+        result["eval_images"] = len(eval_imgs)
+        result["base_ap"] = ap
+    result["model_id"] = model_id(model)
+    out = save_checkpoint(model, args.out, meta=result)
+    result["sha256"] = hashlib.sha256(out.read_bytes()).hexdigest()
+    result["bytes"] = out.stat().st_size
+    card = Path(args.card) if args.card else out.parent / "MODEL_CARD.md"
+    write_model_card(card, out, result, args)
+    if log_file:
+        print(json.dumps(result), file=log_file, flush=True)
+    return result
+
+
+def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
+    ap = r.get("base_ap", {})
+    rows = "\n".join(f"| {c} | {v['AP']:.1f} | {v['AP50']:.1f} |" for c, v in ap.get("per_class", {}).items())
+    text = f"""# Base detector: `{ckpt.name}`
+
+Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
+(frozen, not in this file: fetched at setup by `make setup`), a 1x1 conv 1280->256, an RPN
+(anchors {list(DetectorConfig().anchor_sizes)} x ratios {list(DetectorConfig().aspect_ratios)} on the stride-{DetectorConfig().backbone_stride} map; the last MobileNetV2 stage dilated),
+a two-layer box head (512-d) and TFA's cosine last layer (scale 20) with slots for background,
+the base classes and {args.novel_capacity} novel slots. Input {r['input_size']}x{r['input_size']} (square resize).
+Stored in fp16; loaded as fp32 by `shared.detector.load_checkpoint`.
+
+- **Data**: `{Path(r['dataset']).name}` (Roboflow Aquarium Combined, CC BY 4.0, downscaled to 512 px),
+  split `{args.train_splits}`: {r['train_images']} images, {r['train_boxes']} boxes of the base classes.
+  Boxes of every other class (puffin, starfish, stingray) were removed; their images stay as background.
+- **Base classes** (slot order): {', '.join(r['base_classes'])}
+- **Schedule**: {r['iters']} iterations, batch {r['batch']} images, SGD momentum 0.9, weight decay 1e-4,
+  lr {r['lr']} (linear warm-up, x0.1 at 70 % and 90 %), horizontal-flip augmentation; ImageNet
+  features frozen and cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s).
+  Seed {r['seed']}.
+- **Base AP** (pycocotools, COCO AP 0.5:0.95 / AP50, on `{r.get('eval_splits', '-')}`, {r.get('eval_images', 0)} images):
+  mean **{ap.get('AP', float('nan')):.1f} / {ap.get('AP50', float('nan')):.1f}**
+
+| class | AP | AP50 |
+|---|---|---|
+{rows}
+
+- **Model id** (hash of everything frozen): `{r['model_id']}`
+- **File**: {r['bytes']} bytes, sha256 `{r['sha256']}`
+
+Reproduce: `make base-model` (= `airint train-base --iters {r['iters']} --batch {r['batch']} --lr {r['lr']} --threads {r['threads']}`).
+"""
+    card.parent.mkdir(parents=True, exist_ok=True)
+    card.write_text(text)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="airint train-base")
+    add_arguments(p)
+    args = p.parse_args(argv)
+    r = train(args)
+    print(json.dumps({k: r[k] for k in ("model_id", "sha256", "bytes") if k in r} | {"base_ap": r.get("base_ap", {}).get("AP")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""Detector benchmark figures for ``make bench``: ``bench_detector() -> dict``.
+
+* ``detector_fps_320_1thread``: onboard detector (base checkpoint) frames/s at 320 px, 1 thread;
+* ``finetune_it_per_s``: last-layer iterations/s on cached box-head features (4 images x 128 RoIs);
+* ``full_forward_it_per_s``: the same step through full forward passes (what the cache saves);
+* ``annotation_to_detection_s``: an annotation put on Zenoh -> the robot's first detection of the
+  new class on a held-out photo (router, trainer and detector in this process, loopback);
+* ``head_payload_bytes`` (the trainer's head after the run) and ``head_payload_bytes_20_classes``.
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.paths import REPO_ROOT, aquarium_dir
+
+CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+
+
+def _images(novel: str = "stingray"):
+    from shared.detdata import load_split
+
+    train, _ = load_split(str(aquarium_dir()), ["train"], keep=[novel])
+    valid, _ = load_split(str(aquarium_dir()), ["valid"], keep=[novel])
+    return [im for im in train if novel in im.labels][:3], [im for im in valid if novel in im.labels][:6]
+
+
+def bench_fps(model, images, n: int = 30) -> float:
+    from shared.detector import detect, read_bgr
+
+    frames = [read_bgr(im.path) for im in images]
+    detect(model, frames[0])
+    times = []
+    for i in range(n):
+        t = time.perf_counter()
+        detect(model, frames[i % len(frames)])
+        times.append(time.perf_counter() - t)
+    return 1.0 / statistics.median(times)
+
+
+def bench_finetune(model, images, steps: int = 200) -> tuple[float, float]:
+    import copy
+
+    from shared.detector import last_layer, read_bgr
+    from shared.fewshot import FineTuner, cache_image, full_forward_loss, sample_rois, labels_for
+
+    pred = copy.deepcopy(last_layer(model))
+    ft = FineTuner(pred, seed=0)
+    keys = []
+    for i, im in enumerate(images[:4]):
+        c = cache_image(model, read_bgr(im.path), im.boxes, im.labels, key=str(i))
+        pred.add_class(im.labels[0])  # idempotent
+        ft.add(c)
+        keys.append(str(i))
+    ft.step(keys)
+    t = time.perf_counter()
+    for _ in range(steps):
+        ft.step(keys)
+    cached = steps / (time.perf_counter() - t)
+    # the same work through full forwards (backbone + box head per image), a few steps
+    n, t = 3, time.perf_counter()
+    for _ in range(n):
+        for k in keys:
+            c = ft.pool[k]
+            idx = sample_rois(labels_for(c, pred), 128, 0.25, ft.gen)
+            full_forward_loss(model, read_bgr(images[int(k)].path), c, idx)
+    full = n / (time.perf_counter() - t)
+    return cached, full
+
+
+def bench_annotation_to_detection(timeout: float = 60.0) -> tuple[float, int, float]:
+    """Seconds from an annotation's put to the first robot detection of its class; head bytes; imprint head s."""
+    from shared.bus import Mailbox, open_session, put, subscribe
+    from shared.config import load_config
+    from shared.detector import load_checkpoint, read_bgr
+    from shared.protocol import Annotation, Detections, Frame, Keys, decode
+    from services.base.trainer import TrainerCore, run as run_trainer
+    from services.robot.detector import OnboardDetector, run as run_detector
+    import cv2
+    import socket
+    import tempfile
+
+    novel = "stingray"
+    shots, held = _images(novel)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    base_cfg = load_config(env={})
+    router = open_session(base_cfg["zenoh"], mode="router", listen=[endpoint], connect=[])
+    tmp = tempfile.mkdtemp(prefix="airint-bench-")
+    cfg = base_cfg.override({("zenoh", "connect"): [endpoint], ("bus", "robot_id"): "benchbot",
+                             ("runtime", "state_dir"): tmp, ("detector", "score_thresh"): 0.3})
+    keys = Keys(cfg["bus"]["prefix"])
+    trainer = TrainerCore(load_checkpoint(CHECKPOINT), Path(tmp) / "trainer", aquarium_dir(), idle_after_iters=500)
+    robot = OnboardDetector(load_checkpoint(CHECKPOINT), "benchbot", 0.3)
+    stops = [threading.Event(), threading.Event()]
+    threads = [threading.Thread(target=run_trainer, args=(cfg, stops[0], trainer), daemon=True),
+               threading.Thread(target=run_detector, args=(cfg, stops[1], robot), daemon=True)]
+    for th in threads:
+        th.start()
+    probe = open_session(cfg["zenoh"])
+    dets = Mailbox()
+    sub = subscribe(probe, keys.detections("benchbot"), dets)
+    frames = []
+    for im in held:
+        ok, jpg = cv2.imencode(".jpg", read_bgr(im.path))
+        frames.append((jpg.tobytes(), im))
+    try:
+        time.sleep(1.5)
+        im = shots[0]
+        boxes = [{"box": [float(c) for c in b], "label": l, "score": 1.0} for b, l in zip(im.boxes.tolist(), im.labels)]
+        ann = Annotation("bench-0", "robot1", 0, os.path.relpath(im.path, aquarium_dir()), im.width, im.height,
+                         boxes, time.time())
+        t0 = time.monotonic()
+        put(probe, keys.annotation(), ann.encode(), "control")
+        latency, seq, t_head = float("nan"), 0, float("nan")
+        while time.monotonic() - t0 < timeout:
+            if robot.head_version and np.isnan(t_head):
+                t_head = time.monotonic() - t0
+            got = False
+            for _, p in dets.drain():
+                if any(b["label"] == novel for b in decode(Detections, p).boxes):
+                    got = True
+            if got:
+                latency = time.monotonic() - t0
+                break
+            jpg, src = frames[seq % len(frames)]
+            put(probe, keys.frame("benchbot"), Frame("benchbot", seq, time.time(), jpg, src.width, src.height).encode(),
+                "frame")
+            seq += 1
+            time.sleep(0.2)  # a 5 fps camera
+        from shared.headsync import head_message
+        from shared.detector import last_layer
+        head_bytes = len(head_message(last_layer(trainer.model), max(1, trainer.version), trainer.model_id).encode())
+    finally:
+        for s in stops:
+            s.set()
+        for th in threads:
+            th.join(20)
+        sub.undeclare()
+        probe.close()
+        router.close()
+    return latency, head_bytes, t_head
+
+
+def bench_detector(quick: bool = False) -> dict:
+    """All detector figures (1 torch thread). Missing checkpoint or data set: ``{"skipped": why}``."""
+    from shared.detector import CosineBoxPredictor, load_checkpoint
+    from shared.headsync import head_message
+
+    if not CHECKPOINT.exists() or not aquarium_dir().exists():
+        return {"skipped": "needs models/base/aquarium-mnv2.pt and the aquarium data set"}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model = load_checkpoint(CHECKPOINT)
+        shots, held = _images()
+        out = {"input_size": model.config.input_size, "threads": 1}
+        out["detector_fps_320_1thread"] = round(bench_fps(model, held, 10 if quick else 30), 2)
+        cached, full = bench_finetune(model, shots + held, 50 if quick else 200)
+        out["finetune_it_per_s"] = round(cached, 1)
+        out["full_forward_it_per_s"] = round(full, 2)
+        latency, head_bytes, t_head = bench_annotation_to_detection()
+        out["annotation_to_detection_s"] = round(latency, 2)
+        out["annotation_to_robot_head_s"] = round(t_head, 2)
+        out["head_payload_bytes"] = head_bytes
+        p20 = CosineBoxPredictor(model.config.representation_size, [f"c{i}" for i in range(20)], novel_capacity=0)
+        out["head_payload_bytes_20_classes"] = len(head_message(p20, 1, "0123456789abcdef").encode())
+        return out
+    finally:
+        torch.set_num_threads(threads)
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(bench_detector(quick="--quick" in sys.argv), indent=1))

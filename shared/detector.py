@@ -1,0 +1,331 @@
+"""The few-shot detector: torchvision Faster R-CNN assembled from named parts (TFA architecture).
+
+Parts, each a module you can swap (torchvision's ``FasterRCNN(backbone, box_predictor=...)``):
+
+* ``model.backbone.features`` - ImageNet MobileNetV2 ``features`` (frozen always, fetched at setup);
+* ``model.backbone.reduce``   - 1x1 conv 1280 -> 256 + ReLU (trained in base training, then frozen);
+* ``model.rpn``, ``model.roi_heads.box_head`` - trained in base training, then frozen;
+* ``model.roi_heads.box_predictor`` - :class:`CosineBoxPredictor`, TFA's last layer: scaled cosine
+  classifier (scale 20) + class-specific box regression. The only part fine-tuning trains.
+
+"Freeze all but the last layer" is :func:`freeze_all_but_last_layer` - one line.
+
+Slots of the last layer: ``0`` background, ``1..B`` base classes, then a novel capacity (default
+10) that :meth:`CosineBoxPredictor.grow` extends when it is used up. Unused slots are masked to a
+very negative logit, so they never win.
+
+The model id is a hash of everything frozen (:func:`model_id`): a head is only applied to a model
+with the same id.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+import torch.nn.functional as F
+from torchvision.models.detection import FasterRCNN
+from torchvision.models.detection.faster_rcnn import TwoMLPHead
+from torchvision.models.detection.rpn import AnchorGenerator
+from torchvision.models.detection.transform import GeneralizedRCNNTransform
+from torchvision.ops import MultiScaleRoIAlign
+
+from shared.weights import load_imagenet_features
+
+CHECKPOINT_FORMAT = 1
+BACKGROUND = "__background__"
+UNUSED_LOGIT = -1e4  # unused slots: softmax gives exactly 0, they never win
+
+
+@dataclass
+class DetectorConfig:
+    """Everything that shapes the frozen part of the model (and therefore its id)."""
+
+    input_size: int = 320
+    backbone_stride: int = 16          # 32 = MobileNetV2 as is; 16 = last stage dilated (20x20 map at 320 px)
+    reduced_channels: int = 256
+    representation_size: int = 512
+    roi_output_size: int = 7
+    anchor_sizes: tuple = (16, 32, 64, 128, 256)
+    aspect_ratios: tuple = (0.5, 1.0, 2.0)
+    rpn_pre_nms_test: int = 300
+    rpn_post_nms_test: int = 150
+    rpn_pre_nms_train: int = 1000
+    rpn_post_nms_train: int = 500
+    box_score_thresh: float = 0.05
+    box_detections_per_img: int = 50
+    box_batch_size_per_image: int = 128
+    cosine_scale: float = 20.0
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DetectorConfig":
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in cls.__dataclass_fields__}
+        return cls(**kw)
+
+
+def dilate_last_stage(features: nn.Module, start: int = 14) -> nn.Module:
+    """Stride 32 -> 16: the last stride-2 conv gets stride 1, the 3x3 convs after it dilation 2.
+
+    The ImageNet weights stay valid (DeepLab's trick); small objects get a 2x finer RoI grid.
+    """
+    if getattr(features, "dilated_stride16", False):
+        return features  # already done (a module shared between models)
+    d = 1
+    for block in list(features)[start:]:
+        for m in block.modules():
+            if isinstance(m, nn.Conv2d) and m.kernel_size == (3, 3):
+                if m.stride == (2, 2):
+                    m.stride, d = (1, 1), 2
+                    m.dilation, m.padding = (1, 1), (1, 1)
+                else:
+                    m.dilation, m.padding = (d, d), (d, d)
+    features.dilated_stride16 = True
+    return features
+
+
+class ReducedBackbone(nn.Module):
+    """ImageNet MobileNetV2 features (1280 ch, stride 32) + 1x1 conv to ``out_channels``."""
+
+    def __init__(self, features: nn.Module, out_channels: int = 256):
+        super().__init__()
+        self.features = features
+        self.reduce = nn.Sequential(nn.Conv2d(1280, out_channels, 1), nn.ReLU(inplace=True))
+        self.out_channels = out_channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.reduce(self.features(x))
+
+
+class CosineBoxPredictor(nn.Module):
+    """TFA's last layer: ``scale * cos(x, w_c)`` for every slot + class-specific box deltas.
+
+    ``slot_names[i]`` names slot ``i`` (``""`` = unused); ``active`` masks the used slots.
+    """
+
+    def __init__(self, in_features: int, class_names: Sequence[str], novel_capacity: int = 10,
+                 scale: float = 20.0):
+        super().__init__()
+        n = 1 + len(class_names) + int(novel_capacity)
+        self.in_features = int(in_features)
+        self.scale = float(scale)
+        self.cls_weight = nn.Parameter(torch.randn(n, in_features) * 0.01)
+        self.bbox_pred = nn.Linear(in_features, n * 4)
+        nn.init.normal_(self.bbox_pred.weight, std=0.001)
+        nn.init.zeros_(self.bbox_pred.bias)
+        self.slot_names: list[str] = [BACKGROUND, *class_names] + [""] * int(novel_capacity)
+        self.register_buffer("active", torch.tensor([bool(s) for s in self.slot_names]))
+
+    @property
+    def num_slots(self) -> int:
+        return len(self.slot_names)
+
+    @property
+    def class_names(self) -> list[str]:
+        """Used class names in slot order (background excluded)."""
+        return [s for s in self.slot_names[1:] if s]
+
+    def slot_of(self, name: str) -> int | None:
+        return self.slot_names.index(name) if name in self.slot_names else None
+
+    def free_slots(self) -> int:
+        return sum(1 for s in self.slot_names if not s)
+
+    def add_class(self, name: str, weight: torch.Tensor | None = None, copy_regression: bool = True) -> int:
+        """Put class ``name`` into the first unused slot (growing if none is free); return the slot.
+
+        ``weight``: its cosine weight (imprinting); None keeps the slot's random init (TFA).
+        ``copy_regression``: start its box regression from the mean of the used classes' (else
+        small random, as TFA).
+        """
+        if not name or name == BACKGROUND:
+            raise ValueError(f"bad class name {name!r}")
+        if name in self.slot_names:
+            return self.slot_names.index(name)
+        if self.free_slots() == 0:
+            self.grow(max(1, self.num_slots - 1 - len(self.class_names) or 10))
+        slot = self.slot_names.index("")
+        self.slot_names[slot] = name
+        with torch.no_grad():
+            self.active[slot] = True
+            if weight is not None:
+                self.cls_weight[slot] = weight.to(self.cls_weight)
+            # class-specific regression of a new class starts from the mean of the used classes
+            used = [i for i, s in enumerate(self.slot_names) if s and i not in (0, slot)]
+            w = self.bbox_pred.weight.view(self.num_slots, 4, -1)
+            b = self.bbox_pred.bias.view(self.num_slots, 4)
+            if used and copy_regression:
+                w[slot] = w[used].mean(0)
+                b[slot] = b[used].mean(0)
+            else:
+                w[slot] = torch.randn_like(w[slot]) * 0.001
+                b[slot] = 0.0
+        return slot
+
+    def grow(self, extra: int = 10) -> None:
+        """Add ``extra`` unused slots (the paper's capacity was fixed; ours is not)."""
+        extra = int(extra)
+        if extra <= 0:
+            return
+        d = self.in_features
+        with torch.no_grad():
+            w = torch.cat([self.cls_weight.data, torch.randn(extra, d) * 0.01])
+            bw = torch.cat([self.bbox_pred.weight.data, torch.zeros(extra * 4, d)])
+            bb = torch.cat([self.bbox_pred.bias.data, torch.zeros(extra * 4)])
+        self.cls_weight = nn.Parameter(w)
+        self.bbox_pred = nn.Linear(d, w.shape[0] * 4)
+        self.bbox_pred.weight = nn.Parameter(bw)
+        self.bbox_pred.bias = nn.Parameter(bb)
+        self.slot_names += [""] * extra
+        self.active = torch.cat([self.active, torch.zeros(extra, dtype=torch.bool)])
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = x.flatten(1)
+        cos = F.normalize(x, dim=1) @ F.normalize(self.cls_weight, dim=1).t()
+        logits = (self.scale * cos).masked_fill(~self.active, UNUSED_LOGIT)
+        return logits, self.bbox_pred(x)
+
+
+def imagenet_rgb_tensor(bgr: np.ndarray) -> torch.Tensor:
+    """BGR uint8 (H, W, 3) -> RGB float (3, H, W) in [0, 1]; the model's transform normalises."""
+    if not isinstance(bgr, np.ndarray) or bgr.dtype != np.uint8 or bgr.ndim != 3:
+        raise ValueError("expected a BGR uint8 image (H, W, 3)")
+    return torch.from_numpy(np.ascontiguousarray(bgr[:, :, ::-1].transpose(2, 0, 1))).float().div_(255.0)
+
+
+def build_detector(class_names: Sequence[str], novel_capacity: int = 10, config: DetectorConfig | None = None,
+                   backbone_weights: str | nn.Module | None = "local") -> FasterRCNN:
+    """Assemble the detector from its parts. ``backbone_weights=None`` -> random features (tests)."""
+    cfg = config or DetectorConfig()
+    if isinstance(backbone_weights, nn.Module):
+        features = backbone_weights
+    elif backbone_weights is None:
+        from torchvision.models import mobilenet_v2
+        features = mobilenet_v2(weights=None).features
+    else:
+        features = load_imagenet_features(backbone_weights)
+    if cfg.backbone_stride == 16:
+        features = dilate_last_stage(features)
+    elif cfg.backbone_stride != 32:
+        raise ValueError(f"backbone_stride must be 16 or 32, got {cfg.backbone_stride}")
+    backbone = ReducedBackbone(features, cfg.reduced_channels)
+    anchors = AnchorGenerator(sizes=(tuple(cfg.anchor_sizes),), aspect_ratios=(tuple(cfg.aspect_ratios),))
+    roi_pool = MultiScaleRoIAlign(featmap_names=["0"], output_size=cfg.roi_output_size, sampling_ratio=2)
+    box_head = TwoMLPHead(cfg.reduced_channels * cfg.roi_output_size ** 2, cfg.representation_size)
+    predictor = CosineBoxPredictor(cfg.representation_size, class_names, novel_capacity, cfg.cosine_scale)
+    model = FasterRCNN(
+        backbone, num_classes=None, rpn_anchor_generator=anchors, box_roi_pool=roi_pool, box_head=box_head,
+        box_predictor=predictor, min_size=cfg.input_size, max_size=cfg.input_size,
+        rpn_pre_nms_top_n_train=cfg.rpn_pre_nms_train, rpn_post_nms_top_n_train=cfg.rpn_post_nms_train,
+        rpn_pre_nms_top_n_test=cfg.rpn_pre_nms_test, rpn_post_nms_top_n_test=cfg.rpn_post_nms_test,
+        box_score_thresh=cfg.box_score_thresh, box_detections_per_img=cfg.box_detections_per_img,
+        box_batch_size_per_image=cfg.box_batch_size_per_image)
+    # square input of input_size x input_size (boxes are mapped back per axis by postprocess)
+    model.transform = GeneralizedRCNNTransform(cfg.input_size, cfg.input_size, [0.485, 0.456, 0.406],
+                                               [0.229, 0.224, 0.225], fixed_size=(cfg.input_size, cfg.input_size))
+    model.config = cfg
+    return model
+
+
+def last_layer(model: FasterRCNN) -> CosineBoxPredictor:
+    return model.roi_heads.box_predictor
+
+
+def freeze_all_but_last_layer(model: FasterRCNN) -> None:
+    """Fine-tuning: backbone, RPN and box head frozen; only the cosine last layer trains."""
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in last_layer(model).parameters():
+        p.requires_grad_(True)
+
+
+def frozen_state(model: FasterRCNN) -> dict[str, torch.Tensor]:
+    """Every tensor outside the last layer (what the model id hashes)."""
+    return {k: v for k, v in model.state_dict().items() if not k.startswith("roi_heads.box_predictor.")}
+
+
+def model_id(model: FasterRCNN) -> str:
+    """sha256 (first 16 hex digits) of the config and every frozen tensor, in key order."""
+    h = hashlib.sha256()
+    h.update(repr(sorted(model.config.to_dict().items())).encode())
+    for k, v in sorted(frozen_state(model).items()):
+        h.update(k.encode())
+        h.update(str(tuple(v.shape)).encode())
+        h.update(v.detach().to(torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoint: everything but the ImageNet features (fetched at setup), fp16
+# ---------------------------------------------------------------------------------------------
+def save_checkpoint(model: FasterRCNN, path: str | Path, meta: dict | None = None, dtype=torch.float16) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: (v.to(dtype) if v.is_floating_point() else v)
+             for k, v in model.state_dict().items() if not k.startswith("backbone.features.")}
+    pred = last_layer(model)
+    blob = {"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(), "slot_names": list(pred.slot_names),
+            "state": state, "meta": dict(meta or {})}
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+def load_checkpoint(path: str | Path, backbone_weights: str | nn.Module | None = "local") -> FasterRCNN:
+    """Base checkpoint + ImageNet features -> an eval-mode fp32 detector with ``model.meta``."""
+    blob = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if blob.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: checkpoint format {blob.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    cfg = DetectorConfig.from_dict(blob["config"])
+    slots = blob["slot_names"]
+    base = [s for s in slots[1:] if s]
+    model = build_detector(base, novel_capacity=0, config=cfg, backbone_weights=backbone_weights)
+    pred = last_layer(model)
+    pred.grow(len(slots) - pred.num_slots)
+    pred.slot_names = list(slots)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in blob["state"].items()}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.startswith("backbone.features.")]
+    if missing or unexpected:
+        raise ValueError(f"{path}: checkpoint does not fit the model (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    model.meta = blob.get("meta", {})
+    return model.eval()
+
+
+# ---------------------------------------------------------------------------------------------
+# Inference helpers
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Detection:
+    box: list[float]
+    label: str
+    score: float
+
+
+@torch.inference_mode()
+def detect(model: FasterRCNN, bgr: np.ndarray, score_thresh: float = 0.3) -> list[Detection]:
+    """Boxes in the frame's pixels, labels by slot name, scores >= ``score_thresh``."""
+    model.eval()
+    out = model([imagenet_rgb_tensor(bgr)])[0]
+    names = last_layer(model).slot_names
+    dets = []
+    for b, l, s in zip(out["boxes"].tolist(), out["labels"].tolist(), out["scores"].tolist()):
+        if s >= score_thresh and names[l]:
+            dets.append(Detection([float(c) for c in b], names[l], float(s)))
+    return dets
+
+
+def read_bgr(path: str | Path) -> np.ndarray:
+    img = cv2.imdecode(np.fromfile(str(path), dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None:
+        raise ValueError(f"{path}: not a readable image")
+    return img

@@ -1,0 +1,104 @@
+"""The detector's parts: cosine last layer, growth, model id, checkpoint round trip."""
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from shared.detector import (UNUSED_LOGIT, CosineBoxPredictor, DetectorConfig, build_detector, detect,
+                             freeze_all_but_last_layer, last_layer, load_checkpoint, model_id, save_checkpoint)
+
+torch.set_num_threads(1)
+SMALL = DetectorConfig(input_size=128, rpn_post_nms_test=50, rpn_post_nms_train=64)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    return build_detector(["a", "b"], novel_capacity=2, config=SMALL, backbone_weights=None).eval()
+
+
+def test_cosine_logits_are_scaled_cosines_and_unused_slots_never_win():
+    torch.manual_seed(0)
+    p = CosineBoxPredictor(8, ["a", "b"], novel_capacity=3, scale=20.0)
+    x = torch.randn(5, 8)
+    logits, deltas = p(x)
+    cos = F.normalize(x, dim=1) @ F.normalize(p.cls_weight, dim=1).t()
+    assert torch.allclose(logits[:, :3], 20 * cos[:, :3], atol=1e-5)
+    assert (logits[:, 3:] == UNUSED_LOGIT).all()
+    assert deltas.shape == (5, 6 * 4)
+    # even a feature identical to an unused slot's weight does not pick it
+    x2 = p.cls_weight[4:5].detach().clone()
+    assert p(x2)[0].argmax(1).item() != 4
+    assert F.softmax(p(x2)[0], 1)[0, 3:].max().item() == 0.0
+
+
+def test_add_class_fills_free_slots_then_grows():
+    p = CosineBoxPredictor(8, ["a"], novel_capacity=1)
+    w_a = p.cls_weight[1].detach().clone()
+    assert p.add_class("n1") == 2 and p.free_slots() == 0
+    slot = p.add_class("n2")  # capacity used up: grows
+    assert slot == 3 and p.num_slots > 3 and p.slot_names[:4] == ["__background__", "a", "n1", "n2"]
+    assert torch.equal(p.cls_weight[1].detach(), w_a)  # existing weights kept
+    assert p.add_class("n1") == 2  # idempotent
+    logits, deltas = p(torch.randn(2, 8))
+    assert logits.shape == (2, p.num_slots) and deltas.shape == (2, 4 * p.num_slots)
+    assert p.class_names == ["a", "n1", "n2"]
+
+
+def test_freeze_all_but_last_layer(tiny):
+    freeze_all_but_last_layer(tiny)
+    trainable = {n for n, p in tiny.named_parameters() if p.requires_grad}
+    assert trainable and all(n.startswith("roi_heads.box_predictor.") for n in trainable)
+
+
+def test_model_id_hashes_frozen_parts_only(tiny):
+    mid = model_id(tiny)
+    with torch.no_grad():
+        last_layer(tiny).cls_weight.add_(1.0)
+    assert model_id(tiny) == mid
+    with torch.no_grad():
+        tiny.backbone.reduce[0].bias.add_(1.0)
+    assert model_id(tiny) != mid
+    with torch.no_grad():
+        tiny.backbone.reduce[0].bias.sub_(1.0)
+
+
+def test_checkpoint_round_trip_keeps_id_and_outputs(tiny, tmp_path):
+    path = save_checkpoint(tiny, tmp_path / "m.pt", dtype=torch.float32)
+    back = load_checkpoint(path, backbone_weights=tiny.backbone.features)
+    assert model_id(back) == model_id(tiny)
+    assert last_layer(back).slot_names == last_layer(tiny).slot_names
+    img = (np.random.default_rng(0).random((96, 128, 3)) * 255).astype(np.uint8)
+    a = detect(tiny, img, 0.0)
+    b = detect(back, img, 0.0)
+    assert [d.label for d in a] == [d.label for d in b]
+
+
+def test_fp16_checkpoint_is_small(tiny, tmp_path):
+    path = save_checkpoint(tiny, tmp_path / "m16.pt")
+    n_params = sum(v.numel() for k, v in tiny.state_dict().items() if not k.startswith("backbone.features."))
+    assert path.stat().st_size < n_params * 2 + 200_000
+
+
+def test_committed_checkpoint_matches_its_model_card():
+    import hashlib
+    import re
+
+    from shared.paths import REPO_ROOT
+    from shared.weights import weights_path
+
+    ckpt = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+    card = ckpt.parent / "MODEL_CARD.md"
+    if not ckpt.exists() or not weights_path().exists():
+        pytest.skip("no committed checkpoint or no ImageNet weights in the cache")
+    assert ckpt.stat().st_size <= 30 * 1024 * 1024
+    text = card.read_text()
+    assert hashlib.sha256(ckpt.read_bytes()).hexdigest() in text
+    model = load_checkpoint(ckpt)
+    assert f"`{model_id(model)}`" in text
+    assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
+    assert re.search(r"mean \*\*\d+\.\d / \d+\.\d\*\*", text)

@@ -1,0 +1,149 @@
+"""Few-shot maths: cached-feature fine-tuning, samplers, imprinting, head sync."""
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import collections
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from shared.detector import CosineBoxPredictor, DetectorConfig, build_detector, detect, last_layer, model_id
+from shared.fewshot import (FineTuner, TFASampler, WeightedMixtureSampler, cache_image, full_forward_loss, imprint,
+                            imprint_weight, k_shot_images, labels_for, last_layer_loss, sample_rois)
+from shared.headsync import HeadRejected, apply_head, head_message, predictor_from_head
+from shared.protocol import HeadUpdate, ProtocolError, decode
+
+torch.set_num_threads(1)
+SMALL = DetectorConfig(input_size=128, rpn_post_nms_test=50, rpn_post_nms_train=64)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    return build_detector(["a", "b"], novel_capacity=2, config=SMALL, backbone_weights=None).eval()
+
+
+def _image(seed=0, h=120, w=160):
+    rng = np.random.default_rng(seed)
+    img = (rng.random((h, w, 3)) * 60).astype(np.uint8)
+    img[30:80, 40:100] = (200, 40, 40)
+    return img
+
+
+def test_cached_feature_loss_equals_full_forward_loss(tiny):
+    img = _image()
+    boxes = np.array([[40, 30, 100, 80]], np.float32)
+    c = cache_image(tiny, img, boxes, ["a"], key="x", kind="base")
+    lab = labels_for(c, last_layer(tiny))
+    assert (lab > 0).any() and (lab == 0).any()
+    idx = sample_rois(lab, 32, 0.25, torch.Generator().manual_seed(0))
+    cached = sum(last_layer_loss(last_layer(tiny), c.features[idx], lab[idx], c.reg_targets[idx])).item()
+    full = sum(full_forward_loss(tiny, img, c, idx)).item()
+    assert abs(cached - full) < 2e-3 * max(1.0, abs(full))
+
+
+def test_fine_tuning_on_cache_lowers_the_loss(tiny):
+    pred = CosineBoxPredictor(last_layer(tiny).in_features, ["a", "b"], novel_capacity=2)
+    ft = FineTuner(pred, lr=0.05, seed=0)
+    ft.add(cache_image(tiny, _image(1), np.array([[40, 30, 100, 80]], np.float32), ["a"], key="1"))
+    first = np.mean([ft.step(["1"]) for _ in range(3)])
+    for _ in range(60):
+        ft.step(["1"])
+    assert np.mean([ft.step(["1"]) for _ in range(3)]) < first
+
+
+def test_weighted_mixture_draws_novel_images_r_times_as_often():
+    s = WeightedMixtureSampler(ratio=3, seed=0)
+    for i in range(8):
+        s.add(f"b{i}", "base")
+    for i in range(2):
+        s.add(f"n{i}", "novel")
+    s.add("n0", "novel")  # no duplicates: the ratio comes from weights, not from copies
+    assert abs(s.probability_novel() - 6 / 14) < 1e-9
+    draws = collections.Counter(s.sample(56_000))
+    per_novel = (draws["n0"] + draws["n1"]) / 2
+    per_base = sum(draws[f"b{i}"] for i in range(8)) / 8
+    assert abs(per_novel / per_base - 3.0) < 0.15
+
+
+def test_tfa_sampler_is_uniform_over_the_fixed_set():
+    s = TFASampler([f"k{i}" for i in range(5)], seed=1)
+    draws = collections.Counter(s.sample(500))
+    assert set(draws.values()) == {100}
+
+
+def test_imprinting_sets_the_normalised_mean_and_detects_the_box_class():
+    torch.manual_seed(0)
+    p = CosineBoxPredictor(16, ["a"], novel_capacity=1)
+    feats = torch.randn(3, 16)
+    w = imprint_weight(feats)
+    assert torch.allclose(w, F.normalize(F.normalize(feats, dim=1).mean(0), dim=0))
+    slot = imprint(p, "new", feats)
+    assert p.slot_names[slot] == "new" and p.active[slot]
+    assert p(feats.mean(0, keepdim=True))[0].argmax(1).item() == slot
+    slot2 = imprint(p, "newer", torch.randn(1, 16))  # capacity used up: grows
+    assert slot2 == 3 and p.num_slots >= 4
+
+
+def test_imprint_gt_features_come_from_the_cache(tiny):
+    c = cache_image(tiny, _image(2), np.array([[40, 30, 100, 80], [0, 0, 30, 30]], np.float32), ["n", "a"], key="k")
+    assert c.gt_features().shape[0] == 2 and c.gt_features("n").shape[0] == 1
+
+
+def test_head_round_trip_and_size(tiny):
+    pred = CosineBoxPredictor(512, [f"c{i}" for i in range(20)], novel_capacity=4)
+    msg = head_message(pred, version=3, model_id="abc123", dtype="float16")
+    payload = msg.encode()
+    assert len(payload) <= 1_000_000
+    back = decode(HeadUpdate, payload)
+    p2 = predictor_from_head(back, 512)
+    assert p2.slot_names == pred.slot_names
+    assert torch.allclose(p2.cls_weight, pred.cls_weight.half().float())
+    assert torch.equal(p2.active, pred.active)
+    m32 = head_message(pred, version=4, model_id="abc123", dtype="float32")
+    assert torch.equal(predictor_from_head(decode(HeadUpdate, m32.encode()), 512).cls_weight, pred.cls_weight)
+
+
+def test_head_of_another_model_or_older_version_is_refused(tiny):
+    mid = model_id(tiny)
+    pred = last_layer(tiny)
+    before = tiny.roi_heads.box_predictor
+    with pytest.raises(HeadRejected, match="model id"):
+        apply_head(tiny, head_message(pred, 2, "0000000000000000"), mid, current_version=1)
+    with pytest.raises(HeadRejected, match="not newer"):
+        apply_head(tiny, head_message(pred, 1, mid), mid, current_version=1)
+    assert tiny.roi_heads.box_predictor is before
+    new = apply_head(tiny, head_message(pred, 2, mid), mid, current_version=1)
+    assert tiny.roi_heads.box_predictor is new
+    tiny.roi_heads.box_predictor = before
+
+
+def test_tampered_or_malformed_head_is_refused():
+    pred = CosineBoxPredictor(8, ["a"], novel_capacity=1)
+    msg = head_message(pred, 1, "m1")
+    bad = dict(msg.tensors)
+    data = bytearray(bad["cls_weight"]["data"])
+    data[0] ^= 0xFF
+    bad["cls_weight"] = dict(bad["cls_weight"], data=bytes(data))
+    with pytest.raises(HeadRejected, match="checksum"):
+        predictor_from_head(HeadUpdate(**{**msg.__dict__, "tensors": bad}), 8)
+    wire = msg.to_wire()
+    wire["tensors"]["cls_weight"]["shape"] = [99, 8]
+    import msgpack
+    with pytest.raises(ProtocolError, match="cls_weight.data"):
+        decode(HeadUpdate, msgpack.packb(wire, use_bin_type=True))
+
+
+def test_k_shot_sets_have_k_instances():
+    class Im:
+        def __init__(self, labels):
+            self.labels = labels
+    ims = [Im(["x"]), Im(["x", "x"]), Im(["y", "x"]), Im(["x", "x", "x", "x"]), Im(["y"])]
+    for k in (1, 2, 3):
+        for seed in range(4):
+            shots = k_shot_images(ims, "x", k, seed)
+            assert sum(len(b) for _, b in shots) == k
+            assert all(ims[i].labels[j] == "x" for i, b in shots for j in b)

@@ -1,0 +1,70 @@
+"""The trainer's logic without Zenoh: idempotent annotations, instant class, durable pool and version."""
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from shared.detector import DetectorConfig, build_detector, last_layer, model_id
+from shared.headsync import apply_head
+from shared.protocol import Annotation, HeadUpdate, TrainerStatus, decode
+from services.base.trainer import TrainerCore
+
+torch.set_num_threads(1)
+SMALL = DetectorConfig(input_size=128, rpn_post_nms_test=50, rpn_post_nms_train=64)
+
+
+def tiny():
+    torch.manual_seed(0)
+    return build_detector(["a", "b"], novel_capacity=1, config=SMALL, backbone_weights=None).eval()
+
+
+@pytest.fixture
+def scene(tmp_path):
+    img = (np.random.default_rng(0).random((120, 160, 3)) * 60).astype(np.uint8)
+    img[30:80, 40:100] = (200, 40, 40)
+    (tmp_path / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "s1.jpg"), img)
+    return tmp_path
+
+
+def ann(i, label):
+    return Annotation(f"a{i}", "r1", i, "images/s1.jpg", 160, 120,
+                      [{"box": [40.0, 30.0, 100.0, 80.0], "label": label, "score": 1.0}], time.time()).encode()
+
+
+def test_new_class_is_imprinted_once_and_the_pool_survives_a_restart(scene):
+    core = TrainerCore(tiny(), scene / "state", scene, idle_after_iters=5)
+    assert core.on_annotation("k", ann(1, "ray")) == ["ray"]
+    assert core.on_annotation("k", ann(1, "ray")) is None  # same id: applied once
+    assert core.on_annotation("k", ann(2, "ray")) == []  # known class: no new imprint
+    assert core.on_annotation("k", ann(3, "crab")) == ["crab"]  # capacity 1 used up: the layer grew
+    head = decode(HeadUpdate, core.next_head())
+    assert head.version == 1 and head.slot_names[:5] == ["__background__", "a", "b", "ray", "crab"]
+    assert core.train(5.0) == 5 and not core.wants_training()
+    assert decode(HeadUpdate, core.next_head()).version == 2
+    st = decode(TrainerStatus, core.status().encode())
+    assert st.classes == {"ray": 2.0, "crab": 1.0} and st.head_version == 2 and st.iteration == 5
+    # the robot's mirror (same frozen weights) takes the head
+    robot = tiny()
+    apply_head(robot, head, model_id(robot), 0)
+    assert last_layer(robot).slot_names == head.slot_names
+
+    again = TrainerCore(tiny(), scene / "state", scene)
+    assert again.version == 2 and again.restore() == 3
+    assert again.shots == {"ray": 2, "crab": 1}
+    assert decode(HeadUpdate, again.next_head()).version == 3
+
+
+def test_bad_annotation_or_missing_image_is_counted_not_fatal(scene):
+    core = TrainerCore(tiny(), None, scene)
+    assert core.on_annotation("k", b"garbage") is None
+    bad = Annotation("x", "r1", 1, "images/none.jpg", 160, 120,
+                     [{"box": [1.0, 1.0, 9.0, 9.0], "label": "ray", "score": 1.0}], 0.0).encode()
+    assert core.on_annotation("k", bad) is None
+    assert core.rejected == 2 and not core.wants_training()
