@@ -30,33 +30,11 @@ import torch
 from shared.detdata import ProgressBar, build_eval_cache, coco_ap, load_split, predict_from_cache
 from shared.detector import last_layer, load_checkpoint, read_bgr
 from shared.fewshot import FineTuner, TFASampler, WeightedMixtureSampler, cache_image, imprint, k_shot_images
-from shared.paths import REPO_ROOT, aquarium_dir
+from services.detector_args import add_fsod_arguments as add_arguments  # noqa: F401 (main, tests)
+from shared.paths import aquarium_dir
 
 log = logging.getLogger("airint.eval_fsod")
 DEFAULT_CHECKPOINTS = (5, 10, 20, 30, 60, 120, 300)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dataset", default=None, help="YOLO directory or COCO JSON (default: the aquarium set)")
-    p.add_argument("--checkpoint", default=str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"), help="base detector checkpoint")
-    p.add_argument("--base", default="fish,jellyfish,penguin,shark", help="comma-separated base classes (in the checkpoint)")
-    p.add_argument("--novel", default="puffin,starfish,stingray", help="comma-separated novel classes")
-    p.add_argument("--shots", type=int, nargs="+", default=[1, 2, 3], help="K values: instances per novel class")
-    p.add_argument("--ratio", type=float, nargs="+", default=[1, 2, 3], help="AirInteraction mixture ratios r (novel images r times as often)")
-    p.add_argument("--seeds", type=int, default=5, help="number of random K-shot draws")
-    p.add_argument("--budget", type=float, default=300.0, help="wall-clock seconds of fine-tuning per run")
-    p.add_argument("--checkpoints", type=float, nargs="+", default=None,
-                   help="seconds at which AP is measured (default 5 10 20 30 60 120 300, up to the budget)")
-    p.add_argument("--arrival", type=float, default=3.0, help="AirInteraction: seconds between arriving shots")
-    p.add_argument("--train-splits", default="train", help="splits the shots are drawn from")
-    p.add_argument("--eval-splits", default="valid,test", help="splits AP is measured on")
-    p.add_argument("--max-eval-images", type=int, default=0, help="0 = all (quick runs: fewer)")
-    p.add_argument("--lr", type=float, default=0.01, help="SGD learning rate of the last layer")
-    p.add_argument("--batch", type=int, default=4, help="images per minibatch")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--methods", default="tfa,air,imprint", help="comma-separated subset of tfa, air, imprint")
-    p.add_argument("--json", default=None, help="write all results here")
-    p.add_argument("--plot", default=None, help="write the AP-over-time figure (PNG) here")
 
 
 class Clock:

@@ -24,30 +24,11 @@ import torch
 from shared.detdata import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
                             predict_from_cache, transformed_input)
 from shared.detector import DetectorConfig, build_detector, last_layer, model_id, read_bgr, save_checkpoint
-from shared.paths import REPO_ROOT, aquarium_dir
+from services.detector_args import add_train_base_arguments as add_arguments  # noqa: F401 (main)
+from shared.paths import aquarium_dir
 
 log = logging.getLogger("airint.train_base")
 
-DEFAULT_BASE = "fish,jellyfish,penguin,shark"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dataset", default=None, help="YOLO directory or COCO JSON (default: the aquarium set)")
-    p.add_argument("--base", default=DEFAULT_BASE, help="comma-separated base classes")
-    p.add_argument("--train-splits", default="train", help="splits to train on, comma-separated")
-    p.add_argument("--eval-splits", default="valid,test", help="splits to evaluate base AP on, comma-separated")
-    p.add_argument("--iters", type=int, default=3000, help="training iterations")
-    p.add_argument("--batch", type=int, default=8, help="images per minibatch")
-    p.add_argument("--lr", type=float, default=0.02, help="SGD learning rate (peak)")
-    p.add_argument("--input-size", type=int, default=320, help="square input size in pixels")
-    p.add_argument("--novel-capacity", type=int, default=10, help="unused slots of the last layer for novel classes (it grows beyond)")
-    p.add_argument("--max-images", type=int, default=0, help="0 = all (smoke runs: a few)")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--out", default=str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"), help="checkpoint to write")
-    p.add_argument("--card", default=None, help="model card path (default: MODEL_CARD.md beside --out)")
-    p.add_argument("--log-file", default=None, help="also write progress lines here")
-    p.add_argument("--no-eval", action="store_true", help="skip the base AP evaluation")
 
 
 def build_feature_cache(model, images, flip: bool = True, log_file=None):
