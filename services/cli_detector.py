@@ -18,16 +18,16 @@ def _bus_flags(p: argparse.ArgumentParser, robot: bool = True) -> None:
 
 def register(sub, ev, robot, base=None):
     """Add the detector's subcommands to the parsers of ``airint``; returns the ``base`` group."""
-    from services import eval_fsod, train_base
+    from services.detector_args import add_fsod_arguments, add_train_base_arguments
 
     p = sub.add_parser("train-base", help="train the base detector (Faster R-CNN, MobileNetV2) on the base classes",
                        description="TFA stage 1: train the base detector on a data set's base classes "
                                    "(boxes of other classes removed, their images kept).")
-    train_base.add_arguments(p)
+    add_train_base_arguments(p)
     p = ev.add_parser("fsod", help="few-shot detection: TFA vs AirInteraction vs imprint-only, COCO AP",
                       description="Novel-class AP (pycocotools) of TFA, AirInteraction r=... and imprinting, "
                                   "over seeds, with AP at wall-clock checkpoints.")
-    eval_fsod.add_arguments(p)
+    add_fsod_arguments(p)
     p = robot.add_parser("detector", help="the onboard few-shot detector (follows the trainer's head)",
                          description="Detect on the latest frame with the base model + the latest head; publish detections.")
     _bus_flags(p)
