@@ -77,6 +77,17 @@ def write_markdown(results: dict, path: Path) -> None:
     if "naive_read_ms" in n100:
         lines.append(f"| read at N=100: brute-force shifts / FFT re-transforming every cube / cached spectra ms | "
                      f"{n100['naive_read_ms']:.0f} / {n100['uncached_fft_read_ms']:.0f} / {n100['read_ms']:.1f} | |")
+    d = results.get("detector", {})
+    if "skipped" in d:
+        lines.append(f"| detector | skipped: {d['skipped']} | |")
+    elif d:
+        lines += [f"| detector frames/s at {d['input_size']} px, 1 thread | {d['detector_fps_320_1thread']:.1f} | >= 8 |",
+                  f"| last-layer fine-tuning it/s: cached box-head features / full forward passes | "
+                  f"{d['finetune_it_per_s']:.0f} / {d['full_forward_it_per_s']:.1f} | |",
+                  f"| annotation -> robot-side detection of the new class, s (head on the robot) | "
+                  f"{d['annotation_to_detection_s']:.2f} ({d['annotation_to_robot_head_s']:.2f}) | <= 15 |",
+                  f"| head payload bytes (now / 20 classes) | {d['head_payload_bytes']} / "
+                  f"{d['head_payload_bytes_20_classes']} | <= 1 MB |"]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -95,6 +106,9 @@ def main(cfg, out: str, quick: bool = False) -> int:
     for row in mem.values():
         row["ratio_to_backbone"] = row["read_then_write_ms"] / backbone_ms
     results["memory"] = mem
+    print("bench: detector ...", flush=True)
+    from shared.bench_detector import bench_detector
+    results["detector"] = bench_detector(quick=quick)
     out_path = Path(out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(results, indent=2) + "\n")
