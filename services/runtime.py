@@ -49,6 +49,27 @@ def stop_event() -> threading.Event:
     return stop
 
 
+class Rejections:
+    """Counts a service's rejected messages per kind and logs them without flooding the console.
+
+    A peer's bad message must never stop a service: it is logged (the first five of a kind, then
+    every 100th), counted (status ``bad_messages``) and dropped.
+    """
+
+    def __init__(self, log: logging.Logger):
+        self.log = log
+        self.counts: dict[str, int] = {}
+
+    def reject(self, kind: str, key: str, error: Exception) -> None:
+        n = self.counts[kind] = self.counts.get(kind, 0) + 1
+        if n <= 5 or n % 100 == 0:
+            self.log.warning("rejected %s #%d on %s: %s", kind, n, key, error)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
 class StatusReporter:
     """Publishes a service's :class:`Status` every ``period`` seconds (call ``maybe_publish``)."""
 

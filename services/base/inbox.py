@@ -22,7 +22,7 @@ try:  # the trainer's own status message (detector issue); without it, trainers 
     from shared.protocol import TrainerStatus
 except ImportError:  # pragma: no cover
     TrainerStatus = None
-from services.runtime import start_service, stop_event
+from services.runtime import Rejections, start_service, stop_event
 
 log = logging.getLogger("inbox")
 
@@ -73,28 +73,12 @@ def check_scene(key: str, scene: Scene, keys: Keys) -> None:
                             f"the JPEG is {size[0]}x{size[1]}")
 
 
-class Rejections:
-    """Counts rejected messages per kind and logs them without flooding the console."""
-
-    def __init__(self):
-        self.counts: dict[str, int] = {}
-
-    def reject(self, kind: str, key: str, error: Exception) -> None:
-        n = self.counts[kind] = self.counts.get(kind, 0) + 1
-        if n <= 5 or n % 100 == 0:
-            log.warning("rejected %s #%d on %s: %s", kind, n, key, error)
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts.values())
-
-
 class Inbox:
     """The inbox's logic, free of Zenoh: feed it samples, it says which acks to publish."""
 
     def __init__(self, store: Store, keys: Keys):
         self.store, self.keys = store, keys
-        self.bad = Rejections()
+        self.bad = Rejections(log)
         self.stored = self.duplicates = self.acks = self.store_errors = 0
 
     def on_scene(self, key: str, payload: bytes) -> SceneAck | None:

@@ -19,7 +19,7 @@ from shared.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_s
 from shared.detector import detect, last_layer, load_checkpoint, model_id
 from shared.headsync import HeadRejected, apply_head
 from shared.protocol import Detections, Frame, HeadUpdate, Keys, ProtocolError, decode
-from services.runtime import StatusReporter, start_service, stop_event
+from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
 log = logging.getLogger("detector")
 
@@ -34,7 +34,8 @@ class OnboardDetector:
         self.base_classes = set(last_layer(model).class_names)
         self.score_thresh = score_thresh
         self.head_version = 0
-        self.frames = self.heads_applied = self.heads_rejected = self.bad = 0
+        self.frames = self.heads_applied = self.heads_rejected = 0
+        self.bad = Rejections(log)
         self.last_reject = ""
 
     @property
@@ -64,8 +65,7 @@ class OnboardDetector:
             if img is None:
                 raise ProtocolError("jpeg: cannot be decoded as an image")
         except ProtocolError as e:
-            self.bad += 1
-            log.warning("frame on %s rejected: %s", key, e)
+            self.bad.reject("frame", key, e)
             return None
         dets = detect(self.model, img, self.score_thresh)
         self.frames += 1
@@ -81,7 +81,7 @@ class OnboardDetector:
     def counters(self) -> dict:
         return {"frames_detected": self.frames, "head_version": self.head_version,
                 "heads_applied": self.heads_applied, "heads_rejected": self.heads_rejected,
-                "bad_messages": self.bad, "model_id": self.model_id}
+                "bad_messages": self.bad.total, "model_id": self.model_id}
 
 
 def core_from_config(cfg) -> OnboardDetector:

@@ -20,25 +20,9 @@ from shared.interest import InterestScorer
 from shared.protocol import Detections, Feedback, Frame, Keys, ProtocolError, Scene, SceneAck, decode
 from shared.selection import make_selector
 from services.robot.outbox import Outbox, PendingScene
-from services.runtime import StatusReporter, start_service, stop_event
+from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
 log = logging.getLogger("filter")
-
-
-class BadMessages:
-    """Counts rejected messages per kind and logs them without flooding the console."""
-
-    def __init__(self):
-        self.counts: dict[str, int] = {}
-
-    def reject(self, kind: str, key: str, error: Exception) -> None:
-        n = self.counts[kind] = self.counts.get(kind, 0) + 1
-        if n <= 5 or n % 100 == 0:
-            log.warning("rejected %s #%d on %s: %s", kind, n, key, error)
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts.values())
 
 
 class RobotFilter:
@@ -52,7 +36,7 @@ class RobotFilter:
                                     f["ratio_window"], f["warmup_frames"])
         self.feedback_writes = f["feedback_writes"]
         self.memory_path = memory_path
-        self.bad = BadMessages()
+        self.bad = Rejections(log)
         self.frames_scored = 0
         self.last_score = 0.0
         if memory_path and memory_path.exists():
