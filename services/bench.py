@@ -52,7 +52,8 @@ def bench_filter(cfg, frames: int = 200) -> dict:
     med = np.median(rows, axis=0)
     frame_ms = float(np.median(rows.sum(axis=1)))
     return {"frames": len(rows), "input_size": cfg["backbone"]["input_size"], "memory_size": cfg["memory"]["size"],
-            "stream": replay.description, "frame_ms_median": frame_ms, "frames_per_s": 1000.0 / frame_ms,
+            "feature_shape": list(scorer.memory.shape), "stream": replay.description,
+            "frame_ms_median": frame_ms, "frames_per_s": 1000.0 / frame_ms,
             "decode_ms_median": float(med[0]), "backbone_ms_median": float(med[1]),
             "memory_ms_median": float(med[2]), "memory_to_backbone": float(med[2] / med[1]),
             "target_frames_per_s": 20.0, "target_memory_to_backbone": 0.25}
@@ -70,7 +71,8 @@ def write_markdown(results: dict, path: Path) -> None:
              f"| memory read + write ms/frame on the replay, N={f['memory_size']} | {f['memory_ms_median']:.1f} "
              f"({f['memory_to_backbone']:.0%} of the backbone) | <= 25 % |"]
     for n, row in results["memory"].items():
-        lines.append(f"| memory worst case (random frames) at {n}: read / write / read-then-write ms | "
+        lines.append(f"| memory worst case (random {'x'.join(map(str, f['feature_shape']))} frames) at {n}: "
+                     "read / write / read-then-write ms | "
                      f"{row['read_ms']:.1f} / {row['write_ms']:.1f} / {row['read_then_write_ms']:.1f} "
                      f"({row['ratio_to_backbone']:.0%} of the backbone) | |")
     n100 = results["memory"].get("N=100", {})
@@ -101,7 +103,9 @@ def main(cfg, out: str, quick: bool = False) -> int:
     print("bench: filter frames/s ...", flush=True)
     results["filter"] = bench_filter(cfg, frames=40 if quick else 200)
     print("bench: memory read/write ...", flush=True)
-    mem = bench_memory(sizes=(100, 500, 1000), repeats=5 if quick else 20, naive_repeats=1 if quick else 3)
+    c, h, w = results["filter"]["feature_shape"]  # the cube the filter really stores
+    mem = bench_memory(sizes=(100, 500, 1000), c=c, h=h, w=w, repeats=5 if quick else 20,
+                       naive_repeats=1 if quick else 3)
     backbone_ms = results["filter"]["backbone_ms_median"]
     for row in mem.values():
         row["ratio_to_backbone"] = row["read_then_write_ms"] / backbone_ms

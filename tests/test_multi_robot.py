@@ -78,3 +78,47 @@ def _get(api, path):
         return r.json() if r.status_code == 200 else None
     except httpx.HTTPError:
         return None
+
+
+def test_every_robot_runs_the_trainers_latest_head(zenoh_router, tmp_path):
+    """One annotation at the base: both robots' detectors apply the same head versions."""
+    import re
+
+    from shared.bus import open_session, put
+    from shared.config import load_config
+    from shared.protocol import Keys
+    from tests.basestation import make_scene
+
+    port = free_port()
+    data = tmp_path / "base"
+    env = {**ENV, "AIRINT__BASE__DATA_DIR": str(data), "AIRINT__TRAINER__HEAD_PERIOD_S": "1.0",
+           "AIRINT__TRAINER__IDLE_AFTER_ITERS": "200"}
+    procs = [Service("inbox", ["base", "inbox", "--connect", zenoh_router, "--data-dir", str(data)], env),
+             Service("ui", ["ui", "--connect", zenoh_router, "--data-dir", str(data), "--port", str(port)], env),
+             Service("trainer", ["base", "trainer", "--connect", zenoh_router, "--state-dir", str(tmp_path / "t")], env)]
+    detectors = {r: Service(f"detector-{r}", ["robot", "detector", "--robot-id", r, "--connect", zenoh_router,
+                                              "--state-dir", str(tmp_path / r)], env) for r in ROBOTS}
+    procs += detectors.values()
+    robot = open_session(load_config(env={})["zenoh"], connect=[zenoh_router])
+    try:
+        api = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5)
+        scene = make_scene("ugv1", seq=1, width=320, height=240)
+        assert wait_until(lambda: (put(robot, Keys().scene("ugv1", 1), scene.encode(), "scene"),
+                                   (_get(api, "/api/scenes?status=pending") or {"scenes": []})["scenes"])[1], 90, 1.0)
+        sid = _get(api, "/api/scenes?status=pending")["scenes"][0]["id"]
+        for p in detectors.values():
+            assert p.wait_for_output("; frames of", 120), p.output[-2000:]
+        verdict = {"verdict": "interesting", "boxes": [{"box": [40, 40, 160, 140], "label": "starfish"}]}
+        assert wait_until(lambda: api.post(f"/api/scenes/{sid}/verdict", json=verdict).status_code == 200, 30)
+        for r, p in detectors.items():
+            assert p.wait_for_output("head v1 applied", 120), (r, p.output[-2000:], procs[2].output[-2000:])
+        trainer = procs[2]
+        trainer.stop()
+        last = int(re.findall(r"stopped at head version (\d+)", trainer.output)[-1])
+        assert last >= 1
+        for r, p in detectors.items():
+            assert p.wait_for_output(f"head v{last} applied", 30), (r, last, p.output[-1500:])
+    finally:
+        robot.close()
+        for p in reversed(procs):
+            p.stop()
