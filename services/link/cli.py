@@ -1,0 +1,302 @@
+"""``airint link …``: the link emulator, the two routers of the topology, and its control CLI.
+
+Hooked into ``airint`` by :func:`register` (the parsers) and :func:`dispatch` (the run).
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import sys
+import time
+
+from shared.link import LinkError, LinkSettings, load_schedule, schedule_to_wire
+from shared.logs import setup_logging
+
+
+def _control_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--control", dest="link.control", metavar="HOST:PORT",
+                   help="the link's control API (config link.control, default 127.0.0.1:7480)")
+
+
+def register(sub) -> None:
+    link = sub.add_parser("link", help="the robot<->base link: emulator, routers, run-time control",
+                          description="Emulate the radio link between the robot router and the base router "
+                                      "(blackhole, reset, loss, delay, jitter, rate, schedules); see docs/link.md.")
+    ls = link.add_subparsers(dest="link_command", metavar="COMMAND", required=True)
+
+    p = ls.add_parser("relay", help="TCP relay between the routers that impairs (no root needed)",
+                      description="Accept the robot router's connections on --listen, forward each to --upstream "
+                                  "(the base router's link endpoint) through the impairments; control API on --control.")
+    p.add_argument("--listen", dest="link.relay_listen", metavar="HOST:PORT", help="robot end (config link.relay_listen)")
+    p.add_argument("--upstream", dest="link.base_link_listen", metavar="HOST:PORT",
+                   help="base end: the base router's link endpoint (config link.base_link_listen)")
+    _control_flag(p)
+    _impairment_flags(p, config=True)
+    p.add_argument("--seed", dest="link.seed", type=int, help="seed of the random decisions (config link.seed)")
+    p.add_argument("--schedule", metavar="FILE", help="run this schedule (TOML or JSON) from the start")
+
+    p = ls.add_parser("tun", help="TUN forwarder between two network namespaces that impairs packets (root)",
+                      description="Forward IP packets between the TUN devices of two network namespaces "
+                                  "(made by `--setup` or by the chaos tests), dropping and delaying them.")
+    p.add_argument("--robot-ns", required=True, help="robot-side network namespace")
+    p.add_argument("--base-ns", required=True, help="base-side network namespace")
+    p.add_argument("--setup", action="store_true", help="create both namespaces first (and delete them at exit)")
+    _control_flag(p)
+    _impairment_flags(p, config=True)
+    p.add_argument("--seed", dest="link.seed", type=int, help="seed of the random decisions (config link.seed)")
+
+    p = ls.add_parser("router", help="the robot router or the base router of the two-router topology",
+                      description="robot: listens for robot services (zenoh.router_listen), connects to the base "
+                                  "through the link, one TCP connection per priority band. base: listens for base "
+                                  "services (link.base_router_listen) and for the link (link.base_link_listen).")
+    p.add_argument("--side", choices=["robot", "base"], required=True, help="which router of the topology this is")
+    p.add_argument("--listen", nargs="+", metavar="ENDPOINT", help="endpoints for this side's services")
+    p.add_argument("--link", metavar="HOST:PORT",
+                   help="robot: where the link starts (config link.relay_listen); base: where it arrives "
+                        "(config link.base_link_listen)")
+
+    p = ls.add_parser("set", help="change the link now: --down, --up, --loss, --delay-ms, --rate-kbit, --reset",
+                      description="Change only the settings given, e.g. `airint link set --loss 30 --delay-ms 100 "
+                                  "--rate-kbit 1000`, `airint link set --down`, `airint link set --reset`.")
+    state = p.add_mutually_exclusive_group()
+    state.add_argument("--down", action="store_true", help="blackhole: everything silently vanishes, both ways")
+    state.add_argument("--up", action="store_true", help="the link carries again")
+    _impairment_flags(p, config=False)
+    p.add_argument("--clear", action="store_true", help="back to a perfect link (up, no loss, delay or rate limit)")
+    p.add_argument("--reset", action="store_true", help="cut every connection (after the other changes)")
+    _control_flag(p)
+
+    p = ls.add_parser("status", help="the link's settings, counters and connections (JSON)",
+                      description="Print the link emulator's status as JSON.")
+    _control_flag(p)
+
+    p = ls.add_parser("schedule", help="run a scripted schedule (flapping, outage at t=...) on the link",
+                      description="Post a schedule file (TOML or JSON, see docs/link.md) to the running emulator; "
+                                  "it replaces a running schedule. --stop ends the running one.")
+    p.add_argument("file", nargs="?", help="schedule file (.toml or .json)")
+    p.add_argument("--stop", action="store_true", help="stop the running schedule")
+    _control_flag(p)
+
+
+def _impairment_flags(p: argparse.ArgumentParser, config: bool) -> None:
+    def dest(name):
+        return f"link.{name}" if config else name
+
+    p.add_argument("--loss", dest=dest("loss_pct"), type=float, metavar="PCT", help="loss in percent")
+    p.add_argument("--delay-ms", dest=dest("delay_ms"), type=float, help="one-way delay in ms")
+    p.add_argument("--jitter-ms", dest=dest("jitter_ms"), type=float, help="± uniform jitter in ms")
+    p.add_argument("--rate-kbit", dest=dest("rate_kbit"), type=float, help="rate per direction in kbit/s (0 = unlimited)")
+    if not config:
+        p.add_argument("--rto-ms", dest="rto_ms", type=float, help="relay: stall per lost chunk (0 = 200 ms + 2 x delay)")
+
+
+def settings_from_config(cfg) -> LinkSettings:
+    link = cfg["link"]
+    return LinkSettings(loss_pct=link["loss_pct"], delay_ms=link["delay_ms"], jitter_ms=link["jitter_ms"],
+                        rate_kbit=link["rate_kbit"])
+
+
+def set_changes(args) -> dict:
+    """The ``POST /set`` body that ``airint link set`` flags ask for."""
+    changes: dict = LinkSettings().to_dict() if args.clear else {}
+    if args.down:
+        changes["up"] = False
+    if args.up:
+        changes["up"] = True
+    for name in ("loss_pct", "delay_ms", "jitter_ms", "rate_kbit", "rto_ms"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
+    return changes
+
+
+def dispatch(args, cfg) -> int | None:
+    """Run ``airint link …``; None if the command is not ours."""
+    if args.command != "link":
+        return None
+    from services.link.control import call
+
+    cmd, control = args.link_command, cfg["link"]["control"]
+    try:
+        if cmd == "relay":
+            return run_relay(cfg, args.schedule)
+        if cmd == "tun":
+            from services.link import tun
+            return tun.main(cfg, args.robot_ns, args.base_ns, setup=args.setup)
+        if cmd == "router":
+            return run_router(cfg, args.side, args.listen, args.link)
+        if cmd == "set":
+            changes = set_changes(args)
+            if not changes and not args.reset:
+                print("airint link set: nothing to change (see --help)", file=sys.stderr)
+                return 2
+            out = call(control, "POST", "/set", changes) if changes else None
+            if args.reset:
+                out = call(control, "POST", "/reset", {})
+            print(json.dumps(out["settings"]))
+            return 0
+        if cmd == "status":
+            print(json.dumps(call(control, "GET", "/status"), indent=2))
+            return 0
+        if cmd == "schedule":
+            if args.stop:
+                call(control, "DELETE", "/schedule")
+                return 0
+            if not args.file:
+                print("airint link schedule: give a FILE or --stop", file=sys.stderr)
+                return 2
+            out = call(control, "POST", "/schedule", schedule_to_wire(load_schedule(args.file)))
+            print(json.dumps(out["schedule"]))
+            return 0
+    except LinkError as e:
+        print(f"airint link {cmd}: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"airint link {cmd}: control API at {control} not reachable ({e}); is the emulator running?",
+              file=sys.stderr)
+        return 1
+    return None
+
+
+def run_relay(cfg, schedule_file: str | None = None) -> int:
+    from services.link.control import LinkControl, serve_control, split_hostport
+    from services.link.relay import Relay
+    from services.runtime import stop_event
+
+    link = cfg["link"]
+    setup_logging("link", cfg["runtime"]["log_level"])
+    control = LinkControl(settings_from_config(cfg), seed=link["seed"])
+    relay = Relay(control, split_hostport(link["relay_listen"]), split_hostport(link["base_link_listen"]))
+    server = serve_control(control, *split_hostport(link["control"]))
+    if schedule_file:
+        control.start_schedule(load_schedule(schedule_file))
+    stop = stop_event()
+
+    async def run():
+        done = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        import threading
+        threading.Thread(target=lambda: (stop.wait(), loop.call_soon_threadsafe(done.set)), daemon=True).start()
+        await relay.serve(done)
+
+    try:
+        asyncio.run(run())
+    finally:
+        control.stop_schedule()
+        server.shutdown()
+    return 0
+
+
+def run_router(cfg, side: str, listen: list[str] | None, link_addr: str | None) -> int:
+    import zenoh
+
+    from shared import topology
+    from services.runtime import stop_event
+
+    log = setup_logging(f"{side}-router", cfg["runtime"]["log_level"])
+    stop = stop_event()
+    if side == "robot":
+        conf = topology.robot_router_config(cfg, listen, link_addr)
+        where = f"services on {', '.join(listen or cfg['zenoh']['router_listen'])}; link to " + \
+                ", ".join(topology.link_endpoints(link_addr or cfg["link"]["relay_listen"],
+                                                  cfg["link"]["priority_bands"], cfg["link"]["tls"]))
+    else:
+        conf = topology.base_router_config(cfg, listen, link_addr)
+        where = f"services on {', '.join(listen or [cfg['link']['base_router_listen']])}; link at " + \
+                topology.base_link_endpoint(cfg, link_addr)
+    bands = {"-".join(map(str, r)) for r in topology.check_bands(cfg["link"]["priority_bands"])} if side == "robot" else set()
+    bands = bands or ({"all"} if side == "robot" else set())
+    from shared.protocol import Keys
+
+    keys = Keys(cfg["bus"]["prefix"])
+    session = zenoh.open(conf)
+    log.info("%s router %s: %s", side, session.info.zid(), where)
+    # Each router shows itself with a liveliness token (the UI lists it like a service); the robot
+    # router also watches the base router's token: links up but no token means routing did not
+    # come back over the new links (seen with zenoh 1.10 after outages), so it restarts itself.
+    me = keys.alive(cfg["bus"]["robot_id"] if side == "robot" else "base", "router")
+    token = session.liveliness().declare_token(me)
+    peer_tokens: set[str] = set()
+
+    def on_peer(sample) -> None:
+        (peer_tokens.add if sample.kind == zenoh.SampleKind.PUT else peer_tokens.discard)(str(sample.key_expr))
+
+    watched = session.liveliness().declare_subscriber(keys.alive("base", "router"), on_peer, history=True) \
+        if side == "robot" else None
+    reopen = watch_links(session, log, stop, bands, cfg["link"]["lease_ms"] / 1000.0,
+                         (lambda: bool(peer_tokens)) if side == "robot" else None)
+    for d in (watched, token):
+        try:
+            if d is not None:
+                d.undeclare()
+        except Exception:
+            pass
+    try:
+        session.close()
+    except Exception as e:  # zenoh raises its own error when a close times out
+        log.warning("session close: %s", e)
+    if reopen:
+        # A fresh process image releases every socket of the stuck session; the clients reconnect.
+        log.warning("re-executing the router to rebuild the link")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execv(sys.executable, [sys.executable, *sys.orig_argv[1:]])
+    log.info("%s router stopped", side)
+    return 0
+
+
+def link_view(session) -> tuple[set[str], set[tuple]]:
+    """The routers this router has a transport with, and their links as (zid, band, src, dst)."""
+    import zenoh
+
+    routers = {str(t.zid) for t in session.info.transports() if t.whatami == zenoh.WhatAmI.ROUTER}
+    links = set()
+    for ln in session.info.links():
+        if str(ln.zid) in routers:
+            band = "-".join(map(str, ln.priorities)) if ln.priorities else "all"
+            links.add((str(ln.zid), band, str(ln.src), str(ln.dst)))
+    return routers, links
+
+
+def watch_links(session, log, stop, bands: set[str], missing_s: float, peer_visible=None) -> bool:
+    """Log the link's routers and per-band links until ``stop``; True = reopen the session.
+
+    Seen with zenoh 1.10 after blackouts longer than the lease: the robot router keeps a transport
+    to the base router with no link left at all (or without one band's link) and never rebuilds
+    it, so weights, acks and verdicts have no path. A band missing for ``missing_s`` while that
+    transport exists therefore restarts the router (its clients reconnect within their retry
+    period). ``bands`` is empty on the base side, which only listens.
+    """
+    routers: set[str] = set()
+    links: set[tuple] = set()
+    missing_since = unseen_since = None
+    while not stop.wait(0.25):
+        now_routers, now_links = link_view(session)
+        for z in sorted(now_routers - routers):
+            log.info("link up: router %s reachable", z)
+        for z in sorted(routers - now_routers):
+            log.warning("link lost: router %s gone", z)
+        for ln in sorted(now_links - links):
+            log.info("link band %s up: %s -> %s", *ln[1:])
+        for ln in sorted(links - now_links):
+            log.info("link band %s down: %s -> %s", *ln[1:])
+        routers, links = now_routers, now_links
+        lacking = bands - {ln[1] for ln in links} if routers and bands else set()
+        if lacking:
+            missing_since = missing_since or time.monotonic()
+            if time.monotonic() - missing_since > missing_s:
+                log.warning("link band(s) %s missing for %.1f s while the base is reachable", ",".join(sorted(lacking)),
+                            missing_s)
+                return True
+        else:
+            missing_since = None
+        if peer_visible is not None and routers and links and not peer_visible():
+            unseen_since = unseen_since or time.monotonic()
+            if time.monotonic() - unseen_since > 2 * missing_s:
+                log.warning("link up for %.1f s but the base router's liveliness token is not seen: routing did "
+                            "not come back", 2 * missing_s)
+                return True
+        else:
+            unseen_since = None
+    return False

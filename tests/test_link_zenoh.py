@@ -1,0 +1,180 @@
+"""The two-router topology over the relay, with real Zenoh: priority links, outage detection and
+recovery, reset, TLS. Everything on loopback, in this process (routers are sessions)."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import threading
+import time
+
+import pytest
+
+from shared.bus import open_session, qos_kwargs, wait_until
+from shared.config import load_config
+from shared.link import LinkSettings
+from shared.topology import base_router_config, check_bands, link_endpoints, robot_router_config
+from tests.chaos_helpers import TwoRouters, control_latency, link_cfg, write_link_report
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+
+
+def test_endpoints_and_router_configs():
+    assert link_endpoints("127.0.0.1:7448", ["0-3", "4-7"]) == ["tcp/127.0.0.1:7448?prio=0-3",
+                                                                "tcp/127.0.0.1:7448?prio=4-7"]
+    assert link_endpoints("tcp/10.0.0.2:7450", [], tls=True) == ["tls/10.0.0.2:7450"]
+    with pytest.raises(ValueError, match="cover"):
+        check_bands(["0-3", "5-7"])
+    with pytest.raises(ValueError, match="0-7"):
+        check_bands(["0-9"])
+    cfg = link_cfg()
+    robot = robot_router_config(cfg, ["tcp/127.0.0.1:7447"])
+    assert robot.get_json("connect/endpoints") == '["tcp/127.0.0.1:7448?prio=0-3","tcp/127.0.0.1:7448?prio=4-7"]'
+    assert robot.get_json("transport/link/tx/lease") == "3000"
+    assert robot.get_json("transport/unicast/max_links") == "3"
+    base = base_router_config(cfg)
+    assert base.get_json("listen/endpoints") == '["tcp/127.0.0.1:7449","tcp/127.0.0.1:7450"]'
+    with pytest.raises(ValueError, match="tls_ca"):
+        robot_router_config(link_cfg(tls=True))
+
+
+class Counter:
+    """Robot-side publisher of a counter every 50 ms (control QoS); base-side receiver with times."""
+
+    def __init__(self, t: TwoRouters):
+        zcfg = load_config(env={})["zenoh"]
+        self.robot = open_session(zcfg, connect=[t.robot_endpoint])
+        self.base = open_session(zcfg, connect=[t.base_endpoint])
+        self.got: list[float] = []
+        self.sub = self.base.declare_subscriber("probe/count", lambda s: self.got.append(time.time()))
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        i = 0
+        while not self.stop.is_set():
+            self.robot.put("probe/count", str(i).encode(), **qos_kwargs("control"))
+            i += 1
+            time.sleep(0.05)
+
+    def flowing_since(self, t: float) -> bool:
+        return any(g > t for g in self.got)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(2)
+        self.sub.undeclare()
+        self.base.close()
+        self.robot.close()
+
+
+@pytest.fixture
+def routers():
+    t = TwoRouters()
+    yield t
+    t.close()
+
+
+def test_blackhole_is_noticed_within_the_lease_and_recovered_within_a_second_or_two(routers):
+    assert wait_until(routers.linked, 10)
+    c = Counter(routers)
+    try:
+        assert wait_until(lambda: len(c.got) > 5, 10)
+        routers.relay.control.set({"up": False})
+        t_down = time.time()
+        assert wait_until(lambda: not routers.linked(), 8)            # lease 3 s (+ polling)
+        noticed = time.time() - t_down
+        time.sleep(max(0.0, 6.0 - noticed))
+        routers.relay.control.set({"up": True})
+        t_up = time.time()
+        assert wait_until(lambda: c.flowing_since(t_up), 10)
+        recovered = min(g for g in c.got if g > t_up) - t_up
+        write_link_report("relay_blackhole_6s", {"noticed_after_s": round(noticed, 2),
+                                                 "messages_again_after_s": round(recovered, 2)})
+        assert 2.0 <= noticed <= 5.0, noticed
+        assert recovered <= 2.0, recovered                           # connect retry 0.5 s
+    finally:
+        c.close()
+
+
+def test_reset_cuts_and_the_link_comes_straight_back(routers):
+    assert wait_until(routers.linked, 10)
+    c = Counter(routers)
+    try:
+        assert wait_until(lambda: len(c.got) > 5, 10)
+        before = routers.relay.control.status()["accepted"]
+        routers.relay.control.reset()
+        t = time.time()
+        assert wait_until(lambda: routers.relay.control.status()["accepted"] >= before + 2, 5)
+        assert wait_until(lambda: c.flowing_since(t + 0.2), 5)
+        write_link_report("relay_reset", {"messages_again_after_s": round(min(g for g in c.got if g > t + 0.2) - t, 2)})
+    finally:
+        c.close()
+
+
+def test_priority_links_keep_control_messages_ahead_of_scenes():
+    """Saturated 1 Mbit relay: small INTERACTIVE messages vs ~30 kB scenes, one TCP link vs one per band."""
+    figures = {}
+    for name, bands in (("one_link", ()), ("link_per_priority_band", ("0-3", "4-7"))):
+        t = TwoRouters(LinkSettings(rate_kbit=1000), bands=bands)
+        try:
+            assert wait_until(t.linked, 10)
+            conns = len(t.relay.control.status()["connections"])
+            figures[name] = {**control_latency(t.robot_endpoint, t.base_endpoint, seconds=10.0),
+                             "tcp_connections": conns}
+        finally:
+            t.close()
+    write_link_report("priority_links_1mbit_saturated", figures)
+    one, split = figures["one_link"], figures["link_per_priority_band"]
+    assert one["tcp_connections"] == 1 and split["tcp_connections"] == 2, figures
+    assert split["up"]["lost"] == 0 and split["up"]["p99"] <= 0.5, figures      # behind bulk, same direction
+    assert one["up"]["p50"] >= 4 * max(split["up"]["p50"], 0.05), figures        # one link: queued behind scenes
+
+
+def openssl(*args: str) -> None:
+    subprocess.run(["openssl", *args], check=True, capture_output=True, timeout=60)
+
+
+def make_ca(d, name: str) -> dict:
+    """A CA and one certificate for 127.0.0.1/localhost signed by it (openssl CLI)."""
+    d.mkdir(parents=True, exist_ok=True)
+    ca_key, ca, key, csr, cert = (d / f"{name}-{x}" for x in ("ca.key", "ca.pem", "key.pem", "csr.pem", "cert.pem"))
+    ext = d / f"{name}-ext.cnf"
+    ext.write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n"
+                   "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n")
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(ca_key), "-out", str(ca), "-days", "2",
+            "-subj", f"/CN={name} test CA", "-addext", "basicConstraints=critical,CA:TRUE",
+            "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={name} router")
+    openssl("x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key), "-CAcreateserial", "-out", str(cert),
+            "-days", "2", "-extfile", str(ext))
+    assert "BEGIN PRIVATE KEY" in key.read_text()                     # PKCS#8, what rustls reads
+    return {"tls": True, "tls_ca": str(ca), "tls_cert": str(cert), "tls_key": str(key)}
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command to make test certificates")
+def test_tls_link_and_a_robot_without_the_right_certificate_cannot_join(tmp_path):
+    good = make_ca(tmp_path / "good", "good")
+    t = TwoRouters(tls_files=good)
+    try:
+        assert wait_until(t.linked, 15), "TLS link with the right certificates did not come up"
+        c = Counter(t)
+        try:
+            assert wait_until(lambda: len(c.got) > 3, 10)
+        finally:
+            c.close()
+    finally:
+        t.close()
+    rogue = make_ca(tmp_path / "rogue", "rogue")                      # a certificate our CA never signed
+    intruder = {**good, "tls_cert": rogue["tls_cert"], "tls_key": rogue["tls_key"]}
+    t = TwoRouters(tls_files=good, robot_tls_files=intruder)
+    try:
+        assert not wait_until(t.linked, 6), "a robot router with a foreign certificate joined"
+        assert len(list(t.base.info.routers_zid())) == 0
+    finally:
+        t.close()
+    plain = TwoRouters(tls_files=good, robot_tls_files={"tls": False})  # and one without TLS at all
+    try:
+        assert not wait_until(plain.linked, 4)
+    finally:
+        plain.close()
