@@ -1,0 +1,293 @@
+"""The chaos tests' world: two network namespaces joined only by the TUN forwarder, real processes.
+
+::
+
+  netns robot (10.77.0.1)                               netns base (10.77.0.2)
+  camera, filter ─▶ robot router 127.0.0.1:7447 ══ TUN forwarder ══ base router 10.77.0.2:7450
+                     (one TCP connection per priority band)          127.0.0.1:7449 ◀─ inbox, UI
+
+Every process runs under ``ip netns exec``; the test reads the evidence from files: the robot's
+outbox database (persistent counters, what waits) and the base store (what arrived, how often).
+:meth:`World.close` stops every process and deletes both namespaces, whatever happened.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from shared.link import LinkSettings
+from services.link.control import LinkControl, serve_control
+from services.link.tun import BASE_IP, NetnsPair, TunForwarder
+from tests.procs import REPO, free_port
+
+ROBOT = "chaosbot"
+ROBOT_ROUTER = "tcp/127.0.0.1:7447"     # inside the robot netns
+BASE_ROUTER = "tcp/127.0.0.1:7449"      # inside the base netns
+LINK = f"{BASE_IP}:7450"
+UI_PORT = 8000                          # inside the base netns
+REPORT = REPO / "test-artifacts" / "chaos-report.json"
+
+FAST = {"AIRINT__OUTBOX__RESEND_TIMEOUT_S": "2.0", "AIRINT__RUNTIME__STATUS_PERIOD_S": "0.5",
+        "AIRINT__RUNTIME__LOG_LEVEL": '"INFO"'}
+
+
+def make_frames(folder: Path, n: int, seed: int = 0, size: tuple[int, int] = (320, 240)) -> Path:
+    """``n`` distinct scenes (coloured blocks on noise), so every frame scores differently."""
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    w, h = size
+    for i in range(n):
+        img = rng.integers(0, 60, (h, w, 3), dtype=np.uint8)
+        for _ in range(1 + i % 3):
+            x, y = int(rng.integers(0, w - 90)), int(rng.integers(0, h - 70))
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(30, 90)), y + int(rng.integers(20, 70))),
+                          [int(c) for c in rng.integers(80, 255, 3)], -1)
+        cv2.imwrite(str(folder / f"{i:04d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return folder
+
+
+class NsProcess:
+    """``ip netns exec NS python -m MODULE ARGS`` with its output captured (like tests.procs.Service)."""
+
+    def __init__(self, name: str, netns: str, module: str, args: list[str], env: dict | None = None, log_dir: Path | None = None):
+        self.name = name
+        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                    **(env or {})}
+        self.proc = subprocess.Popen(["ip", "netns", "exec", netns, sys.executable, "-m", module, *args], cwd=REPO,
+                                     env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     start_new_session=True)
+        self.lines: list[str] = []
+        self.log = open(log_dir / f"{name}.log", "a") if log_dir else None
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            if self.log:
+                self.log.write(line)
+                self.log.flush()
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for_output(self, text: str, timeout: float = 60.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if text in self.output:
+                return True
+            if self.proc.poll() is not None:
+                return text in self.output
+            time.sleep(0.1)
+        return False
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int | None:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, sig)      # its own session: ip netns exec and python both
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        self._reader.join(2)
+        if self.log:
+            self.log.close()
+            self.log = None
+        return self.proc.returncode
+
+    def kill(self) -> int | None:
+        return self.stop(signal.SIGKILL)
+
+
+class World:
+    def __init__(self, tmp: Path, settings: LinkSettings | None = None, seed: int = 0,
+                 bands: tuple[str, ...] | None = None, outbox: dict | None = None):
+        self.tmp = tmp
+        self.logs = tmp / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, NsProcess] = {}
+        self.state = tmp / "robot-state"
+        self.data = tmp / "base-data"
+        if bands is None:   # AIRINT_CHAOS_BANDS="" runs the suite over one TCP link
+            env_bands = os.environ.get("AIRINT_CHAOS_BANDS")
+            bands = ("0-3", "4-7") if env_bands is None else tuple(b for b in env_bands.split(",") if b)
+        self.bands = bands
+        self.env = {**FAST, "AIRINT__LINK__PRIORITY_BANDS": json.dumps(list(bands))}
+        for k, v in (outbox or {}).items():
+            self.env[f"AIRINT__OUTBOX__{k.upper()}"] = str(v)
+        self.pair = NetnsPair()
+        self.control = self.fwd = self.server = None
+        try:
+            # The robot router's reconnect SYNs at most ~1 s apart after any outage (docs/link.md):
+            # 4 linear 1-s retries (tcp_syn_linear_timeouts, kernel >= 6.7), then zenoh retries anew.
+            subprocess.run(self.pair.exec_prefix("robot") + ["sysctl", "-qw", "net.ipv4.tcp_syn_retries=4"],
+                           check=False, timeout=10)
+            self.control = LinkControl(settings, seed)
+            self.fwd = TunForwarder(self.control, self.pair.robot, self.pair.base)
+            self.control_addr = f"127.0.0.1:{free_port()}"
+            self.server = serve_control(self.control, "127.0.0.1", int(self.control_addr.split(":")[1]))
+            self.start("base-router", "base", "services.link",
+                       ["router", "--side", "base", "--listen", BASE_ROUTER, "--link", LINK])
+            self.start("robot-router", "robot", "services.link",
+                       ["router", "--side", "robot", "--listen", ROBOT_ROUTER, "--link", LINK])
+            assert self.procs["robot-router"].wait_for_output("link up", 30), self.procs["robot-router"].output
+        except BaseException:
+            self.close()
+            raise
+
+    # -- processes
+    def start(self, name: str, side: str, module: str, args: list[str], env: dict | None = None) -> NsProcess:
+        old = self.procs.get(name)
+        if old is not None and old.alive():
+            raise RuntimeError(f"{name} is running")
+        ns = self.pair.robot if side == "robot" else self.pair.base
+        p = NsProcess(name, ns, module, args, {**self.env, **(env or {})}, self.logs)
+        self.procs[name] = p
+        return p
+
+    def start_filter(self, **env) -> NsProcess:
+        p = self.start("filter", "robot", "services.cli",
+                       ["robot", "filter", "--robot-id", ROBOT, "--connect", ROBOT_ROUTER, "--state-dir", str(self.state),
+                        "--threshold-mode", "fixed", "--threshold", "0.0"], env)
+        assert p.wait_for_output("scoring frames", 120), p.output
+        return p
+
+    def start_camera(self, frames: Path, fps: float, loop: bool = False) -> NsProcess:
+        return self.start("camera", "robot", "services.cli",
+                          ["robot", "camera", "--robot-id", ROBOT, "--connect", ROBOT_ROUTER, "--source", str(frames),
+                           "--fps", str(fps), "--loop" if loop else "--no-loop"])
+
+    def start_inbox(self) -> NsProcess:
+        p = self.start("inbox", "base", "services.cli",
+                       ["base", "inbox", "--connect", BASE_ROUTER, "--data-dir", str(self.data)])
+        assert p.wait_for_output("storing scenes", 60), p.output
+        return p
+
+    def start_ui(self) -> NsProcess:
+        p = self.start("ui", "base", "services.cli",
+                       ["ui", "--connect", BASE_ROUTER, "--data-dir", str(self.data), "--port", str(UI_PORT)])
+        assert wait_for(lambda: self.ui_get("/api/status") is not None, 60), p.output
+        return p
+
+    # -- the UI inside the base namespace (HTTP from a thread that entered it)
+    def ui_call(self, method: str, path: str, body: dict | None = None, timeout: float = 10.0):
+        result: list = [None]
+
+        def run():
+            from services.link.tun import _setns
+            _setns(f"/run/netns/{self.pair.base}")
+            data = None if body is None else json.dumps(body).encode()
+            req = urllib.request.Request(f"http://127.0.0.1:{UI_PORT}{path}", data=data, method=method,
+                                         headers={"Content-Type": "application/json"})
+            try:
+                with urllib.request.urlopen(req, timeout=timeout) as r:
+                    result[0] = json.loads(r.read())
+            except (OSError, ValueError):
+                result[0] = None
+
+        t = threading.Thread(target=run, daemon=True)   # setns changes only this thread's namespace
+        t.start()
+        t.join(timeout + 2)
+        return result[0]
+
+    def ui_get(self, path: str):
+        return self.ui_call("GET", path)
+
+    # -- evidence
+    def outbox(self) -> dict:
+        """The robot's persistent outbox counters and what still waits (seq → score)."""
+        path = self.state / ROBOT / "outbox.sqlite"
+        if not path.exists():
+            return {"counters": {}, "waiting": {}}
+        db = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=10)
+        try:
+            counters = dict(db.execute("SELECT name, value FROM counters").fetchall())
+            waiting = dict(db.execute("SELECT seq, score FROM outbox").fetchall())
+            applied = [r[0] for r in db.execute("SELECT id FROM applied_feedback ORDER BY applied")]
+        finally:
+            db.close()
+        return {"counters": counters, "waiting": waiting, "applied_feedback": applied}
+
+    def base_scenes(self) -> list[dict]:
+        """Scenes in the base store in arrival order: seq, score, copies, received."""
+        from services.base.store import DB_NAME
+        path = self.data / DB_NAME
+        if not path.exists():
+            return []
+        db = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=10)
+        db.row_factory = sqlite3.Row
+        try:
+            rows = db.execute("SELECT id, seq, score, copies, received FROM scenes WHERE robot = ? ORDER BY id",
+                              (ROBOT,)).fetchall()
+        except sqlite3.OperationalError:
+            return []
+        finally:
+            db.close()
+        return [dict(r) for r in rows]
+
+    def close(self) -> None:
+        for p in reversed(list(self.procs.values())):
+            try:
+                p.stop(timeout=10)
+            except Exception:
+                pass
+        if self.server is not None:
+            self.server.shutdown()
+        if self.control is not None:
+            self.control.stop_schedule()
+        if self.fwd is not None:
+            self.fwd.close()
+        self.pair.close()
+
+
+def wait_for(predicate, timeout: float, period: float = 0.2) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if predicate():
+                return True
+        except (sqlite3.Error, OSError):
+            pass
+        time.sleep(period)
+    return bool(predicate())
+
+
+def latency_samples(path: Path) -> list[tuple[float, float]]:
+    """``(sent, latency)`` of every probe sample a listener wrote."""
+    out = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            sent, got = map(float, line.split())
+        except ValueError:
+            continue
+        out.append((sent, got - sent))
+    return out
+
+
+def write_report(scenario: str, result: dict) -> None:
+    """Merge one scenario's figures into test-artifacts/chaos-report.json."""
+    REPORT.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        report = json.loads(REPORT.read_text())
+    except (OSError, ValueError):
+        report = {}
+    report[scenario] = {**result, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    REPORT.write_text(json.dumps(report, indent=2, sort_keys=True))
