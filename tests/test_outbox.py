@@ -77,3 +77,14 @@ def test_feature_store_is_bounded(tmp_path):
         ob.keep_features(seq, torch.full((2, 1, 1), float(seq)))
     assert ob.features(0) is None and ob.features(1) is None
     assert ob.features(3)[0, 0, 0].item() == 3.0
+
+
+def test_resend_now_makes_every_unacked_scene_due_best_first(tmp_path):
+    ob = Outbox(tmp_path / "o.sqlite", in_flight=2, resend_timeout_s=60)
+    for seq, s in enumerate([0.2, 0.9, 0.5]):
+        ob.add(scene(seq, s))
+    for p in ob.due(now=100.0):
+        ob.mark_sent(p.seq, now=100.0)
+    assert ob.due(now=101.0) == []
+    assert ob.resend_now() == 2
+    assert [p.seq for p in ob.due(now=101.0)] == [1, 2]

@@ -45,8 +45,10 @@ def frames_dir(tmp_path):
 class ProbeBase:
     """A stand-in for the base station: receives scenes, acks them (or not), reads status."""
 
-    def __init__(self, endpoint: str, ack: bool = True):
+    def __init__(self, endpoint: str, ack: bool = True, present: bool = True):
         self.session = open_session(load_config(env={})["zenoh"], connect=[endpoint])
+        # the filter sends only while the base inbox's liveliness token is on the bus
+        self.token = self.session.liveliness().declare_token(KEYS.alive("base", "inbox")) if present else None
         self.scenes, self.status = Mailbox(), Mailbox()
         self.received: list[Scene] = []
         self.latest_status: dict = {}
@@ -76,6 +78,8 @@ class ProbeBase:
         return wait_until(lambda: (self.pump(), predicate())[1], timeout, 0.1)
 
     def close(self) -> None:
+        if self.token is not None:
+            self.token.undeclare()
         for s in self.subs:
             s.undeclare()
         self.session.close()
@@ -207,3 +211,25 @@ def test_feedback_over_zenoh_is_applied_once(router, frames_dir, tmp_path):
         filt.stop(signal.SIGINT)
         base.close()
     assert filt.proc.returncode == 0
+
+
+def test_scenes_wait_while_the_base_is_away_then_best_first(router, frames_dir, tmp_path):
+    base = ProbeBase(router, present=False)
+    filt = Service("filter", filter_args(router, tmp_path / "state"), FAST_RESEND)
+    try:
+        assert filt.wait_for_output("scoring frames", 60), filt.output
+        cam = Service("camera", camera_args(router, frames_dir))
+        assert cam.proc.wait(30) == 0
+        assert base.wait(lambda: base.filter_counter("selected") >= 10, 30), filt.output
+        time.sleep(1.5)
+        base.pump()
+        assert base.received == [] and base.filter_counter("sent") == 0   # nothing into a dead link
+        base.token = base.session.liveliness().declare_token(KEYS.alive("base", "inbox"))
+        assert base.wait(lambda: base.filter_counter("outbox_count") == 0, 60), filt.output
+        first = [s.score for s in base.received[:4]]                      # the first in-flight window
+        rest = [s.score for s in base.received[4:]]
+        assert first == sorted(first, reverse=True) and min(first) >= max(rest), (first, rest)
+        assert "base inbox reachable" in filt.output
+    finally:
+        filt.stop()
+        base.close()

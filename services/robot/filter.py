@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
+import zenoh
 
 from shared.bus import LatestSlot, Mailbox, RateMeter, open_session, put, subscribe
 from shared.interest import InterestScorer
@@ -135,8 +137,25 @@ class RobotFilter:
         log.info("scene %d marked uninteresting: written into memory %d times", fb.seq, self.feedback_writes)
         return True
 
+    base_online = True  # main() starts it False until the base inbox's liveliness token is seen
+
+    def on_base_alive(self, alive: bool) -> None:
+        """The base inbox appeared or vanished (its liveliness token; link loss looks the same).
+
+        While it is gone nothing is sent (re-sending into a dead link only queues stale copies);
+        when it is back every unacked scene is due at once, so the highest score arrives first.
+        """
+        if alive and not self.base_online:
+            self.outbox.resend_now()
+            log.info("base inbox reachable: sending %d waiting scenes, highest score first", len(self.outbox))
+        elif not alive and self.base_online:
+            log.warning("base inbox unreachable (link down?): %d scenes wait in the outbox", len(self.outbox))
+        self.base_online = alive
+
     def scenes_to_send(self) -> list[Scene]:
         """Due scenes as messages, marked sent (the caller puts them on the wire)."""
+        if not self.base_online:
+            return []
         out = []
         for p in self.outbox.due():
             out.append(Scene(self.robot, p.seq, p.stamp, p.score, p.jpeg, p.width, p.height, p.source,
@@ -170,12 +189,28 @@ def main(cfg) -> int:
         from services.robot.sources import image_folder
         log_.info("prefilled memory with %d scenes", scorer.prefill(image_folder(Path(cfg["memory"]["prefill"]))))
     log_.info("outbox holds %d scenes from before", len(outbox))
-    frames, control, detections = LatestSlot(), Mailbox(), Mailbox(1000)
+    frames, control, detections, base_alive = LatestSlot(), Mailbox(), Mailbox(1000), Mailbox(1000)
+    core.base_online = False
+    # Scenes are put from their own thread: a reliable put on a congested or dead link blocks, and
+    # the filter must keep scoring (and selecting) frames meanwhile.
+    sender, sending = ThreadPoolExecutor(1, thread_name_prefix="scene-sender"), None
     with open_session(cfg["zenoh"]) as session:
         subs = [subscribe(session, keys.frame(robot), frames),
                 subscribe(session, keys.scene_ack(robot), control),
                 subscribe(session, keys.feedback(robot), control),
-                subscribe(session, keys.detections(robot), detections)]
+                subscribe(session, keys.detections(robot), detections),
+                session.liveliness().declare_subscriber(
+                    keys.alive("base", "inbox"),
+                    lambda s: base_alive.offer(str(s.key_expr), b"+" if s.kind == zenoh.SampleKind.PUT else b"-"),
+                    history=True)]
+
+        def put_scenes(batch: list[Scene]) -> None:
+            try:
+                for scene in batch:
+                    put(session, keys.scene(robot, scene.seq), scene.encode(), "scene")
+            except Exception as e:  # the outbox re-sends after its timeout; the sender must live on
+                log_.warning("sending scenes failed (%s); they will be re-sent", e)
+
         token = session.liveliness().declare_token(keys.alive(robot, "filter"))
         status = StatusReporter(session, keys, robot, "filter", cfg["runtime"]["status_period_s"])
         meter, last_snapshot = RateMeter(), time.monotonic()
@@ -183,14 +218,17 @@ def main(cfg) -> int:
         while not stop.is_set():
             for key, payload in detections.drain():
                 core.on_detections(key, payload)
+            for _, sign in base_alive.drain():
+                core.on_base_alive(sign == b"+")
             for key, payload in control.drain():
                 (core.on_ack if key.endswith("scene-ack") else core.on_feedback)(key, payload)
             item = frames.take(timeout=0.05)
             if item is not None:
                 core.on_frame(*item)
                 meter.tick()
-            for scene in core.scenes_to_send():
-                put(session, keys.scene(robot, scene.seq), scene.encode(), "scene")
+            if sending is None or sending.done():
+                batch = core.scenes_to_send()
+                sending = sender.submit(put_scenes, batch) if batch else None
             status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced})
             if time.monotonic() - last_snapshot > cfg["filter"]["snapshot_period_s"]:
                 core.save_memory()
@@ -199,6 +237,7 @@ def main(cfg) -> int:
         token.undeclare()
         for s in subs:
             s.undeclare()
+        sender.shutdown(wait=False, cancel_futures=True)
     log_.info("stopped; %d scenes wait in the outbox", len(outbox))
     outbox.close()
     return 0

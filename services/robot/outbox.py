@@ -160,6 +160,10 @@ class Outbox:
             if attempts > 1:
                 self._bump("resent")
 
+    def resend_now(self) -> int:
+        """Make every unacked scene due at once (the base came back): highest score goes first."""
+        return self.db.execute("UPDATE outbox SET last_sent = NULL WHERE last_sent IS NOT NULL").rowcount
+
     def ack(self, seq: int) -> bool:
         """The base stored ``seq``: forget it. False if unknown (already acked or evicted)."""
         cur = self.db.execute("DELETE FROM outbox WHERE seq = ?", (seq,))
