@@ -224,9 +224,18 @@ def run_router(cfg, side: str, listen: list[str] | None, link_addr: str | None) 
 
     watched = session.liveliness().declare_subscriber(keys.alive("base", "router"), on_peer, history=True) \
         if side == "robot" else None
-    reopen = watch_links(session, log, stop, bands, cfg["link"]["lease_ms"] / 1000.0,
-                         (lambda: bool(peer_tokens)) if side == "robot" else None)
-    for d in (watched, token):
+    lease_s = cfg["link"]["lease_ms"] / 1000.0
+    # The end-to-end probe: the base router answers a query on every priority band; the robot router
+    # asks all the time. Links "up" with no answer for a while is the other stuck state seen with
+    # zenoh 1.10 after flapping (transports and tokens look fine, nothing is routed).
+    ping_key = f"{keys.prefix}/base/router/ping"
+    # (a reply travels at its query's priority: the probe's INTERACTIVE_HIGH, the control band)
+    pong = session.declare_queryable(ping_key, lambda q: q.reply(ping_key, b"pong", express=True)) \
+        if side == "base" else None
+    probe = PathProbe(session, ping_key, lease_s, stop) if side == "robot" else None
+    reopen = watch_links(session, log, stop, bands, lease_s,
+                         (lambda: bool(peer_tokens)) if side == "robot" else None, probe)
+    for d in (watched, token, pong):
         try:
             if d is not None:
                 d.undeclare()
@@ -259,7 +268,44 @@ def link_view(session) -> tuple[set[str], set[tuple]]:
     return routers, links
 
 
-def watch_links(session, log, stop, bands: set[str], missing_s: float, peer_visible=None) -> bool:
+class PathProbe:
+    """Queries the base router's ping in a thread; remembers when each priority last got an answer."""
+
+    # The control band (0-3): weights, acks and verdicts must get through. The data band is not
+    # probed: behind a saturated link a scene queue can legitimately delay it for many seconds.
+    PRIORITIES = ("INTERACTIVE_HIGH",)
+
+    def __init__(self, session, key: str, timeout_s: float, stop):
+        import threading
+
+        self.session, self.key, self.timeout_s, self.stop = session, key, timeout_s, stop
+        self.last_ok = {p: time.monotonic() for p in self.PRIORITIES}
+        threading.Thread(target=self._run, daemon=True, name="path-probe").start()
+
+    def _run(self) -> None:
+        import zenoh
+
+        while not self.stop.is_set():
+            for name in self.PRIORITIES:
+                try:
+                    replies = self.session.get(self.key, timeout=self.timeout_s,
+                                               priority=getattr(zenoh.Priority, name))
+                    if any(r.ok is not None for r in replies):
+                        self.last_ok[name] = time.monotonic()
+                except Exception:  # a closing session: the watcher is ending anyway
+                    return
+            self.stop.wait(0.5)
+
+    def silent_s(self) -> float:
+        """Seconds since the least recently answered band last answered."""
+        return time.monotonic() - min(self.last_ok.values())
+
+    def rearm(self) -> None:
+        self.last_ok = dict.fromkeys(self.last_ok, time.monotonic())
+
+
+def watch_links(session, log, stop, bands: set[str], missing_s: float, peer_visible=None,
+                probe: PathProbe | None = None) -> bool:
     """Log the link's routers and per-band links until ``stop``; True = reopen the session.
 
     Seen with zenoh 1.10 after blackouts longer than the lease: the robot router keeps a transport
@@ -291,6 +337,13 @@ def watch_links(session, log, stop, bands: set[str], missing_s: float, peer_visi
                 return True
         else:
             missing_since = None
+        if probe is not None:
+            if not (routers and links):
+                probe.rearm()  # a link that is down is not a stuck link
+            elif probe.silent_s() > 4 * missing_s:
+                log.warning("link up but the base router has not answered for %.1f s: routing is stuck",
+                            probe.silent_s())
+                return True
         if peer_visible is not None and routers and links and not peer_visible():
             unseen_since = unseen_since or time.monotonic()
             if time.monotonic() - unseen_since > 2 * missing_s:
