@@ -4,16 +4,7 @@
 """
 from __future__ import annotations
 
-import argparse
-
-
-def _bus_flags(p: argparse.ArgumentParser, robot: bool = True) -> None:
-    if robot:
-        p.add_argument("--robot-id", dest="bus.robot_id", help="this robot's id (config bus.robot_id)")
-    p.add_argument("--prefix", dest="bus.prefix", help="key expression prefix (config bus.prefix)")
-    p.add_argument("--connect", dest="zenoh.connect", nargs="+", metavar="ENDPOINT",
-                   help="zenoh endpoints to connect to (config zenoh.connect)")
-    p.add_argument("--state-dir", dest="runtime.state_dir", help="durable state directory (config runtime.state_dir)")
+from services.cli import _bus_flags
 
 
 def register(sub, ev, robot, base=None):

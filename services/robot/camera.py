@@ -4,9 +4,10 @@ from __future__ import annotations
 import time
 
 import cv2
+import numpy as np
 
 from shared.bus import RateMeter, declare_publisher, open_session
-from shared.protocol import Frame, Keys
+from shared.protocol import Frame, Keys, ProtocolError, decode
 from services.robot.sources import SourceError, frames
 from services.runtime import StatusReporter, start_service, stop_event
 
@@ -16,6 +17,15 @@ def encode_jpeg(img, quality: int) -> bytes:
     if not ok:
         raise ValueError("JPEG encoding failed")
     return buf.tobytes()
+
+
+def decode_frame(payload: bytes) -> tuple[Frame, np.ndarray]:
+    """A ``frame`` message and its image (BGR), or :class:`ProtocolError` for either being bad."""
+    frame = decode(Frame, payload)
+    img = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ProtocolError("jpeg: cannot be decoded as an image")
+    return frame, img
 
 
 def main(cfg, replay_factory=None) -> int:

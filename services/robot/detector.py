@@ -11,14 +11,13 @@ from __future__ import annotations
 import logging
 import time
 
-import cv2
-import numpy as np
 import zenoh
 
 from shared.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, subscribe
 from shared.detector import detect, last_layer, load_checkpoint, model_id
 from shared.headsync import HeadRejected, apply_head
-from shared.protocol import Detections, Frame, HeadUpdate, Keys, ProtocolError, decode
+from shared.protocol import Detections, HeadUpdate, Keys, ProtocolError, decode
+from services.robot.camera import decode_frame
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
 log = logging.getLogger("detector")
@@ -60,10 +59,7 @@ class OnboardDetector:
 
     def on_frame(self, key: str, payload: bytes) -> Detections | None:
         try:
-            frame = decode(Frame, payload)
-            img = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
-            if img is None:
-                raise ProtocolError("jpeg: cannot be decoded as an image")
+            frame, img = decode_frame(payload)
         except ProtocolError as e:
             self.bad.reject("frame", key, e)
             return None

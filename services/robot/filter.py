@@ -12,16 +12,16 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 import zenoh
 
 from shared.bus import LatestSlot, Mailbox, RateMeter, open_session, put, subscribe
 from shared.interest import InterestScorer
-from shared.protocol import Detections, Feedback, Frame, Keys, ProtocolError, Scene, SceneAck, decode
+from shared.protocol import Detections, Feedback, Keys, ProtocolError, Scene, SceneAck, decode
 from shared.selection import make_selector
 from services.robot.outbox import Outbox, PendingScene
+from services.robot.camera import decode_frame
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
 log = logging.getLogger("filter")
@@ -85,10 +85,7 @@ class RobotFilter:
     def on_frame(self, key: str, payload: bytes) -> int | None:
         """Score one frame; returns the new scene's seq if it was selected."""
         try:
-            frame = decode(Frame, payload)
-            img = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
-            if img is None:
-                raise ProtocolError("jpeg: cannot be decoded as an image")
+            frame, img = decode_frame(payload)
         except ProtocolError as e:
             self.bad.reject("frame", key, e)
             return None
