@@ -17,6 +17,7 @@ import warnings
 from pathlib import Path
 
 from shared.aucop import DEFAULT_DELTAS, MissingFramesWarning, evaluate_dataset
+from services.argtypes import non_negative_int, positive_float, positive_int
 
 PROG = "airint eval aucop"
 
@@ -24,36 +25,6 @@ __all__ = ["add_arguments", "run", "format_table", "write_plot"]
 
 
 # --------------------------------------------------------------------------- arguments
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -67,20 +38,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="scores files, 'frame_index score' a line; the i-th pairs with the i-th --ground-truth file",
     )
     parser.add_argument(
-        "--delta", nargs="+", type=_positive_float, default=list(DEFAULT_DELTAS), metavar="D",
+        "--delta", nargs="+", type=positive_float, default=list(DEFAULT_DELTAS), metavar="D",
         help="accept the top floor(D*k) frames of a window holding k interesting frames "
         "(default: 1 2 4)",
     )
     parser.add_argument(
-        "--tol", type=_non_negative_int, default=1, metavar="FRAMES",
+        "--tol", type=non_negative_int, default=1, metavar="FRAMES",
         help="a hit within this many frames of the interesting frame counts (default: 1)",
     )
     parser.add_argument(
-        "--min-object", dest="min_object", type=_non_negative_int, default=1, metavar="K",
+        "--min-object", dest="min_object", type=non_negative_int, default=1, metavar="K",
         help="accept at least the top K frames of every window (default: 1)",
     )
     parser.add_argument(
-        "--resolution", type=_positive_int, default=100, metavar="R",
+        "--resolution", type=positive_int, default=100, metavar="R",
         help="number of window lengths, i*L/R for i = 1..R (default: 100)",
     )
     parser.add_argument(

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from shared.replay import MissionReplay, load_dataset
+from services.argtypes import positive_int
 
 PROG = "airint replay export"
 _SYNTHETIC_WORDS = ("synthetic", "none")
@@ -29,16 +30,6 @@ def _size(text: str) -> tuple[int, int]:
     if len(parts) != 2 or min(parts) < 8 or max(parts) > 8192:
         raise argparse.ArgumentTypeError(f"invalid size {text!r} (expected WxH, each 8..8192)")
     return parts[0], parts[1]
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid count {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
 
 
 def _names(values: list[str] | None) -> list[str] | None:
@@ -64,7 +55,7 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                         "space- or comma-separated")
     g.add_argument("--interesting", nargs="+", metavar="CLASS", default=None,
                    help="classes whose visible boxes make a frame interesting (default: every class not boring)")
-    g.add_argument("--max-images", type=_positive_int, default=None, metavar="N",
+    g.add_argument("--max-images", type=positive_int, default=None, metavar="N",
                    help="use at most N source images (short demos/tests; default: all the ordering uses)")
     g.add_argument("--splits", nargs="+", metavar="SPLIT", default=None,
                    help="YOLO splits to use, in order (default: all of train valid test that exist)")
