@@ -91,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-dir", dest="base.data_dir", help="base store: database and images (config base.data_dir)")
     p.add_argument("--host", dest="ui.host", help="address to bind (config ui.host; 127.0.0.1 = this machine only)")
     p.add_argument("--port", dest="ui.port", type=int, help="port to serve on (config ui.port)")
+    p.add_argument("--link-control", dest="ui.link_controls", action="append", metavar="[ROBOT=]HOST:PORT",
+                   help="a link emulator's control API for the page's link panel; repeat for several "
+                        "(config ui.link_controls)")
 
     ev = sub.add_parser("eval", help="evaluations").add_subparsers(dest="eval_command", metavar="EVAL", required=True)
     p = ev.add_parser("aucop", help="AUC of online precision (ECCV'20) of score files against ground truth",

@@ -40,6 +40,8 @@ def service_commands(config_path: str | None, cfg=None) -> list[tuple[str, list[
         ]
     link = [sys.executable, "-m", "services.link"] + opts      # light: no torch import
     to_base = ["--connect", cfg["link"]["base_router_listen"]]
+    # the page's link panel drives this relay unless the config names its own link controls
+    link_panel = [] if cfg["ui"]["link_controls"] else ["--link-control", cfg["link"]["control"]]
     return [
         ("base-router", link + ["router", "--side", "base"]),
         ("link", link + ["relay"]),
@@ -47,7 +49,7 @@ def service_commands(config_path: str | None, cfg=None) -> list[tuple[str, list[
         ("camera", base + ["robot", "camera"]),
         ("filter", base + ["robot", "filter"]),
         ("inbox", base + ["base", "inbox"] + to_base),
-        ("ui", base + ["ui"] + to_base),
+        ("ui", base + ["ui"] + to_base + link_panel),
         ("trainer", base + ["base", "trainer"] + to_base),
         ("detector", base + ["robot", "detector"]),
     ]

@@ -79,6 +79,11 @@ class Keys:
     def feedback(self, robot: str) -> str:
         return f"{self.prefix}/{robot}/feedback"
 
+    # robot -> base
+    def feedback_ack(self, robot: str = "*") -> str:
+        """The filter's cumulative ack of applied verdicts; ``*``: every robot's (the UI listens)."""
+        return f"{self.prefix}/{robot}/feedback-ack"
+
     # base -> trainer
     def annotation(self) -> str:
         return f"{self.prefix}/base/annotation"
@@ -329,20 +334,45 @@ VERDICTS = ("uninteresting",)
 
 @dataclass(frozen=True)
 class Feedback(Message):
-    """``{p}/{robot}/feedback``: the operator's verdict on scene ``seq``. ``id`` makes it idempotent."""
+    """``{p}/{robot}/feedback``: the operator's verdict on scene ``seq``. ``id`` makes it idempotent.
+
+    ``fseq`` numbers the robot's verdicts 1, 2, 3, ... in the order the operator gave them, within
+    the base's verdict log ``epoch``; the robot applies them in that order. ``acked`` is the highest
+    ``fseq`` the base has an ack for: the base never sends those again, so the robot must not wait
+    for them (a robot whose state was lost jumps to it).
+    """
 
     TYPE: ClassVar[str] = "feedback"
-    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "verdict": "str", "id": "str"}
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "verdict": "str", "id": "str",
+                                      "fseq": "int", "acked": "int", "epoch": "id"}
     robot: str
     seq: int
     verdict: str
     id: str
+    fseq: int
+    acked: int
+    epoch: str
 
     def validate(self) -> None:
         if self.verdict not in VERDICTS:
             raise ProtocolError(f"verdict: {self.verdict!r} not one of {list(VERDICTS)}")
         if not self.id:
             raise ProtocolError("id: empty")
+        if self.fseq < 1:
+            raise ProtocolError("fseq: must be >= 1")
+        if self.acked >= self.fseq:
+            raise ProtocolError(f"acked: {self.acked} must be below fseq {self.fseq}")
+
+
+@dataclass(frozen=True)
+class FeedbackAck(Message):
+    """``{p}/{robot}/feedback-ack``: every verdict up to ``fseq`` of log ``epoch`` is applied (cumulative)."""
+
+    TYPE: ClassVar[str] = "feedback_ack"
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "fseq": "int", "epoch": "id"}
+    robot: str
+    fseq: int
+    epoch: str
 
 
 @dataclass(frozen=True)
@@ -457,8 +487,8 @@ class TrainerStatus(Message):
     annotations: int = 0
 
 
-MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Frame, Scene, SceneAck, Feedback, Status, Annotation,
-                                                                HeadUpdate, Detections, TrainerStatus)}
+MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Frame, Scene, SceneAck, Feedback, FeedbackAck, Status,
+                                                                Annotation, HeadUpdate, Detections, TrainerStatus)}
 
 
 def encode(msg: Message) -> bytes:

@@ -21,7 +21,7 @@ class QoS:
 
 QOS: dict[str, QoS] = {
     "weights": QoS("INTERACTIVE_HIGH", "BLOCK", True, True),     # detector head sync (detector issue)
-    "control": QoS("INTERACTIVE_LOW", "BLOCK", True, True),      # scene-ack, feedback, annotations
+    "control": QoS("INTERACTIVE_LOW", "BLOCK", True, True),      # scene-ack, feedback, feedback-ack, annotations
     "scene": QoS("DATA_HIGH", "BLOCK", True, False),             # candidate scenes with JPEG
     "status": QoS("DATA", "DROP", True, False),                  # periodic status: the next one replaces it
     "frame": QoS("DATA_LOW", "DROP", False, False),              # camera frames: latest wins

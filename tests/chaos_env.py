@@ -137,9 +137,10 @@ class World:
         self.control = self.fwd = self.server = None
         try:
             # The robot router's reconnect SYNs at most ~1 s apart after any outage (docs/link.md):
-            # 4 linear 1-s retries (tcp_syn_linear_timeouts, kernel >= 6.7), then zenoh retries anew.
-            subprocess.run(self.pair.exec_prefix("robot") + ["sysctl", "-qw", "net.ipv4.tcp_syn_retries=4"],
-                           check=False, timeout=10)
+            # an attempt gives up after ((2 << 3) - 1) x 1 s = 15 s, all its SYNs 1 s apart (linear
+            # timeouts, kernel >= 6.7), then zenoh retries anew 0.5 s later.
+            for setting in ("net.ipv4.tcp_syn_retries=3", "net.ipv4.tcp_syn_linear_timeouts=16"):
+                subprocess.run(self.pair.exec_prefix("robot") + ["sysctl", "-qw", setting], check=False, timeout=10)
             self.control = LinkControl(settings, seed)
             self.fwd = TunForwarder(self.control, self.pair.robot, self.pair.base)
             self.control_addr = f"127.0.0.1:{free_port()}"
@@ -221,10 +222,25 @@ class World:
         try:
             counters = dict(db.execute("SELECT name, value FROM counters").fetchall())
             waiting = dict(db.execute("SELECT seq, score FROM outbox").fetchall())
-            applied = [r[0] for r in db.execute("SELECT id FROM applied_feedback ORDER BY applied")]
+            applied = [r[0] for r in db.execute("SELECT id FROM applied_feedback ORDER BY applied, rowid")]
         finally:
             db.close()
         return {"counters": counters, "waiting": waiting, "applied_feedback": applied}
+
+    def feedback_acked(self) -> int:
+        """The highest verdict fseq the base has the robot's ack for."""
+        from services.base.store import DB_NAME
+        path = self.data / DB_NAME
+        if not path.exists():
+            return 0
+        db = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=10)
+        try:
+            row = db.execute("SELECT acked FROM feedback_acks WHERE robot = ?", (ROBOT,)).fetchone()
+        except sqlite3.OperationalError:
+            return 0
+        finally:
+            db.close()
+        return int(row[0]) if row else 0
 
     def base_scenes(self) -> list[dict]:
         """Scenes in the base store in arrival order: seq, score, copies, received."""

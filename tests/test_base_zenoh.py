@@ -13,9 +13,9 @@ from fastapi.testclient import TestClient
 
 from shared import protocol
 from shared.bus import Mailbox, open_session, put, subscribe, wait_until
-from shared.protocol import Annotation, Feedback, Keys, SceneAck, Status, decode
+from shared.protocol import Annotation, Feedback, FeedbackAck, Keys, SceneAck, Status, decode
 from services.annotator_ui.app import create_app
-from services.annotator_ui.publisher import Redelivery, ZenohPublisher
+from services.annotator_ui.publisher import FeedbackSync, Redelivery, ZenohPublisher
 from services.annotator_ui.routers import LiveSettings
 from services.base import inbox
 from services.base.store import Store
@@ -125,7 +125,7 @@ def test_verdicts_reach_the_robot_and_the_trainer(base):
     assert base.feedback.wait(5)
     [(key, payload)] = base.feedback.drain()
     assert key == KEYS.feedback(ROBOT)
-    assert decode(Feedback, payload) == Feedback(ROBOT, 1, "uninteresting", v["id"])
+    assert decode(Feedback, payload) == Feedback(ROBOT, 1, "uninteresting", v["id"], 1, 0, base.store.feedback_epoch)
 
     boxes = [{"box": [10, 20, 100, 120], "label": "starfish"}]
     a = base.client.post(f"/api/scenes/{ids[2]}/verdict", json={"verdict": "interesting", "boxes": boxes}).json()
@@ -198,3 +198,46 @@ def test_stored_feedback_is_sent_again_when_the_robot_appears(base):
         token.undeclare()
     finally:
         redelivery.close()
+
+
+def test_unacked_feedback_is_resent_oldest_first_until_acked(base):
+    for seq in (1, 2, 3):
+        base.send(make_scene(ROBOT, seq))
+    assert wait_until(lambda: len(base.acks) >= 3, 10)
+    ids = {s["seq"]: s["id"] for s in base.client.get("/api/scenes").json()["scenes"]}
+    sync = FeedbackSync(base.ui_session, KEYS, base.store, base.publisher, period=0.3, limit=10)
+    try:
+        for seq in (1, 2, 3):
+            base.client.post(f"/api/scenes/{ids[seq]}/verdict", json={"verdict": "uninteresting", "id": f"v{seq}"})
+        got: list[Feedback] = []
+
+        def collect(n: int) -> bool:
+            got.extend(decode(Feedback, p) for _, p in base.feedback.drain())
+            return len(got) >= n
+
+        assert wait_until(lambda: collect(0) and all([f.fseq for f in got].count(n) >= 2 for n in (1, 2, 3)), 10)
+        assert {f.id: f.fseq for f in got} == {"v1": 1, "v2": 2, "v3": 3}   # live, then re-sent until acked
+        epoch = base.store.feedback_epoch
+        garbage = [b"", b"\xc1\xc1", FeedbackAck(ROBOT, 2, epoch).encode()[:-2], SceneAck(ROBOT, 2).encode(),
+                   b"\x92" + b"\xff" * (9 * 1024 * 1024)]          # empty, msgpack garbage, truncated, wrong type, oversized
+        for g in garbage:
+            put(base.robot, KEYS.feedback_ack(ROBOT), g, "control")
+        put(base.robot, KEYS.feedback_ack(ROBOT), FeedbackAck(ROBOT, 3, "another-log").encode(), "control")
+        put(base.robot, KEYS.feedback_ack(ROBOT), FeedbackAck(ROBOT, 2, epoch).encode(), "control")
+        assert wait_until(lambda: base.store.feedback_acked(ROBOT) == 2, 10), sync.counters()
+        assert wait_until(lambda: sync.bad.counts.get("feedback_ack") == len(garbage), 5), sync.counters()
+        assert sync.stale_acks == 1 and base.store.feedback_acked(ROBOT) == 2   # another log's ack changes nothing
+        time.sleep(0.5)
+        base.feedback.drain()
+        got.clear()
+        assert wait_until(lambda: collect(2), 5)
+        assert {f.fseq for f in got} == {3} and all(f.acked == 2 for f in got)   # only what is above the ack
+        put(base.robot, KEYS.feedback_ack(ROBOT), FeedbackAck(ROBOT, 3, epoch).encode(), "control")
+        assert wait_until(lambda: base.store.feedback_acked(ROBOT) == 3, 10)
+        time.sleep(0.5)
+        base.feedback.drain()
+        time.sleep(1.0)
+        assert base.feedback.drain() == []                           # all acked: the re-sends stopped
+        assert sync._thread.is_alive()
+    finally:
+        sync.close()

@@ -189,20 +189,15 @@ def test_flapping_link_with_verdicts(world_factory, tmp_path):
               "drained_after_flapping_s": round(time.time() - t_end, 1)}
     result["selected_during_flapping"] = selected_flapping
     result["ui_redeliveries_logged"] = w.procs["ui"].output.count("appeared: sent")
+    result["verdicts_acked_at_base"] = w.feedback_acked()
     write_report("3_flapping_2s_x10", result)
     assert ok, result
     assert_delivery(f)
     assert posted and result["verdict_ids_applied_once"], result
-    if not applied_ok:
-        # Verdicts the UI published while the link was down are sent again only when the filter's
-        # liveliness token reappears at the UI; across these short flaps it was seen reappearing
-        # less often than the link came back, so some never arrive. Needs feedback acks or a
-        # periodic re-send of unapplied verdicts (docs/link.md, "Known gaps").
-        pytest.xfail(f"verdicts applied {f['feedback_applied']} of {len(posted)} posted")
-    if not result["verdicts_applied_in_order"]:
-        # Every verdict applied exactly once, but the UI's re-sends (oldest first, on the filter's
-        # token appearing) interleave with live ones, so the robot applies them out of posting order.
-        pytest.xfail(f"verdicts applied once each but not in posting order: {applied} vs {posted}")
+    # Feedback is acked (feedback-ack) and the UI re-sends every unacked verdict each second; the
+    # filter applies fseq n only after n - 1: every verdict once, in posting order (docs/protocol.md).
+    assert applied_ok, result
+    assert result["verdicts_applied_in_order"], result
 
 
 def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
@@ -378,6 +373,9 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     t_up = time.time()
     caught_up = wait_for(lambda: versions(w)[1] >= trainer_at_up, 30)
     t_caught = time.time()
+    # when the detector applied the head it runs (its own clock, the same host's): the base only sees
+    # it with its next status (0.5 s) and this poll (0.2 s); a head applied later still only overestimates
+    applied_at = float(robot_status(w, ROBOT, "detector").get("head_applied_at", 0.0))
     # the trainer is killed and restarted: its version goes on, and the robot follows again
     trainer.kill()
     before_kill = versions(w)
@@ -390,20 +388,17 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     after_ok = wait_for(lambda: versions(w)[1] >= target, 60)
     t_after = time.time()
     result = {"outage_s": round(t_up - t_down, 1), "trainer_version_at_restore": trainer_at_up,
-              "robot_caught_up_after_restore_s": round(t_caught - t_up, 2) if caught_up else None,
+              "robot_caught_up_after_restore_s": round(applied_at - t_up, 2) if caught_up else None,
+              "base_saw_it_after_restore_s": round(t_caught - t_up, 2) if caught_up else None,
               "versions_before_trainer_kill": before_kill, "trainer_imprint_after_restart_version": target,
               "robot_reached_it_after_s": round(t_after - t_restart, 2) if after_ok else None,
               "versions_at_end": versions(w),
               "trainer_restored_log": [l.strip() for l in trainer.lines if "restored" in l],
               "robot_router_log": [l.strip() for l in w.procs["robot-router"].lines if "link" in l][-3:],
               "heads_applied_log": [l.strip() for l in det.lines if "applied" in l][-8:],
-              "measured_by": "the detector's status as stored by the base inbox (status period 0.5 s)"}
+              "robot_router_restarts": sum("re-executing" in l for l in w.procs["robot-router"].lines),
+              "measured_by": "head_applied_at in the detector's status (robot clock) - the link's return; "
+                             "base_saw_it: when the base inbox had stored that status (period 0.5 s)"}
     write_report("4b_trainer_heads_outage_restart", result)
-    met = caught_up and t_caught - t_up <= 5.0 + 1.0 and after_ok     # ≤ 5 s (+ status period and polling)
-    if not met:
-        # After a blackout longer than the lease the base router drops and re-accepts the robot router,
-        # but the robot router does not cycle its side (no "link lost" there), so the detector's
-        # "trainer token reappeared → query the head" path does not fire and heads put meanwhile are
-        # not routed for a long time. Needs the detector to re-query when the trainer's status
-        # announces a newer head_version, or zenoh.ext advanced pub/sub (docs/link.md, "Known gaps").
-        pytest.xfail(f"robot did not run the latest head within 5 s of the link's return: {result}")
+    assert caught_up and after_ok, result
+    assert applied_at - t_up <= 5.0, result          # the weights guarantee (docs/link.md)

@@ -9,7 +9,7 @@ from shared.backbone import Backbone
 from shared.config import load_config
 from shared.interest import InterestScorer
 from shared.memory import VisualMemory
-from shared.protocol import Feedback, Frame
+from shared.protocol import Feedback, FeedbackAck, Frame
 from services.robot.filter import RobotFilter
 from services.robot.outbox import Outbox
 
@@ -52,8 +52,11 @@ def test_feedback_makes_a_similar_scene_score_lower(backbone, tmp_path):
     for f in (with_fb, without):
         for i, j in enumerate(jpegs):
             seqs[id(f), i] = f.on_frame("k", frame(i, j))
-    assert with_fb.on_feedback("k", Feedback("r1", seqs[id(with_fb), 0], "uninteresting", "fb-1").encode())
-    assert not with_fb.on_feedback("k", Feedback("r1", seqs[id(with_fb), 0], "uninteresting", "fb-1").encode())
+    assert with_fb.on_feedback("k", Feedback("r1", seqs[id(with_fb), 0], "uninteresting", "fb-1", 1, 0, "e").encode())
+    assert with_fb.ack_due
+    assert not with_fb.on_feedback("k", Feedback("r1", seqs[id(with_fb), 0], "uninteresting", "fb-1", 1, 0, "e").encode())
+    assert with_fb.feedback_ack() == FeedbackAck("r1", 1, "e") and not with_fb.ack_due
+    assert with_fb.counters()["feedback_fseq"] == 1 and with_fb.counters()["feedback_duplicates"] == 1
     with_fb.on_frame("k", frame(10, jpegs[0]))
     without.on_frame("k", frame(10, jpegs[0]))
     assert with_fb.last_score < without.last_score - 1e-3, (with_fb.last_score, without.last_score)
@@ -73,7 +76,12 @@ def test_repetition_lowers_interest(backbone, tmp_path):
 
 def test_feedback_for_unknown_or_other_robot_is_ignored(backbone, tmp_path):
     f = make_filter(backbone, tmp_path, "d")
-    assert not f.on_feedback("k", Feedback("r1", 999, "uninteresting", "x").encode())   # features unknown
-    assert not f.on_feedback("k", Feedback("r2", 0, "uninteresting", "y").encode())     # not ours
+    assert not f.on_feedback("k", Feedback("r1", 999, "uninteresting", "x", 1, 0, "e").encode())   # features unknown
+    assert f.feedback_ack() == FeedbackAck("r1", 1, "e")                   # ... but it is done with: no stall
+    assert not f.on_feedback("k", Feedback("r2", 0, "uninteresting", "y", 2, 0, "e").encode())     # not ours
+    assert not f.ack_due and f.counters()["feedback_fseq"] == 1
     assert f.on_frame("k", frame(0, b"\xff\xd8garbage")) is None
-    assert f.bad.counts == {"frame": 1}
+    for bad in (b"", b"\xc1", Feedback("r1", 1, "uninteresting", "z", 2, 0, "e").encode()[:-3],
+                FeedbackAck("r1", 1, "e").encode()):                   # garbage, truncated, wrong type
+        assert not f.on_feedback("k", bad)
+    assert f.bad.counts == {"frame": 1, "feedback": 4} and f.counters()["feedback_fseq"] == 1

@@ -4,8 +4,8 @@ import time
 import msgpack
 import pytest
 
-from shared.protocol import (MAX_JPEG_BYTES, MESSAGE_TYPES, Annotation, Feedback, Frame, Keys, ProtocolError,
-                             Scene, SceneAck, Status, decode)
+from shared.protocol import (MAX_JPEG_BYTES, MESSAGE_TYPES, Annotation, Feedback, FeedbackAck, Frame, Keys,
+                             ProtocolError, Scene, SceneAck, Status, decode)
 
 JPEG = b"\xff\xd8\xff\xe0" + b"\0" * 16 + b"\xff\xd9"
 
@@ -16,9 +16,10 @@ def good_messages():
         Frame("robot1", 3, now, JPEG, 320, 240),
         Scene("robot1", 7, now, 0.8, JPEG, 320, 240, boxes=[{"box": [1, 2, 3, 4], "label": "fish", "score": 0.9}]),
         SceneAck("robot1", 7),
-        Feedback("robot1", 7, "uninteresting", "fb-1"),
+        Feedback("robot1", 7, "uninteresting", "fb-1", 3, 1, "log-a"),
         Status("robot1", "filter", now, 12.5, {"outbox_count": 3, "mode": "adaptive"}),
         Annotation("a-1", "robot1", 7, "robot1/7", 320, 240, [{"box": [0, 0, 10, 10], "label": "starfish"}], now),
+        FeedbackAck("robot1", 3, "log-a"),
     ]
 
 
@@ -32,7 +33,7 @@ def test_round_trip(msg):
 
 
 def test_every_type_is_registered():
-    assert set(MESSAGE_TYPES) == {"frame", "scene", "scene_ack", "feedback", "status", "annotation",
+    assert set(MESSAGE_TYPES) == {"frame", "scene", "scene_ack", "feedback", "feedback_ack", "status", "annotation",
                                   "head", "detections", "trainer_status"}
 
 
@@ -115,6 +116,37 @@ def test_feedback_verdict_and_id_checked():
         decode(Feedback, wire(fb, id=""))
 
 
+@pytest.mark.parametrize("changes, match", [
+    ({"fseq": 0}, "fseq: must be >= 1"),
+    ({"fseq": -1}, r"fseq: -1 out of range"),
+    ({"fseq": "3"}, "fseq: expected an integer, got str"),
+    ({"fseq": KeyError}, "fseq: required field missing"),
+    ({"acked": 3}, "acked: 3 must be below fseq 3"),
+    ({"acked": KeyError}, "acked: required field missing"),
+    ({"epoch": "a/b"}, "epoch: 'a/b' is not an id"),
+    ({"epoch": KeyError}, "epoch: required field missing"),
+])
+def test_feedback_order_fields_checked(changes, match):
+    with pytest.raises(ProtocolError, match=match):
+        decode(Feedback, wire(good_messages()[3], **changes))
+
+
+@pytest.mark.parametrize("payload, match", [
+    (b"", "not a msgpack"),
+    (FeedbackAck("robot1", 3, "log-a").encode()[:-4], "not a msgpack"),           # truncated
+    (wire(FeedbackAck("robot1", 3, "log-a"), type="scene_ack"), "type: expected 'feedback_ack'"),
+    (SceneAck("robot1", 3).encode(), "type: expected 'feedback_ack'"),              # wrong type
+    (wire(FeedbackAck("robot1", 3, "log-a"), fseq=1.5), "fseq: expected an integer, got float"),
+    (wire(FeedbackAck("robot1", 3, "log-a"), fseq=True), "fseq: expected an integer, got bool"),
+    (wire(FeedbackAck("robot1", 3, "log-a"), robot="base"), "reserved"),
+    (wire(FeedbackAck("robot1", 3, "log-a"), epoch=KeyError), "epoch: required field missing"),
+    (b"\x92" + b"\xff" * (9 * 1024 * 1024), "exceeds"),                                # oversized
+])
+def test_bad_feedback_acks(payload, match):
+    with pytest.raises(ProtocolError, match=match):
+        decode(FeedbackAck, payload)
+
+
 def test_annotation_boxes_must_be_inside_image():
     ann = good_messages()[5]
     with pytest.raises(ProtocolError, match="not inside the 320x240 image"):
@@ -141,6 +173,8 @@ def test_keys():
     assert k.scenes() == "airint/*/scene/**"
     assert k.scene_ack("r1") == "airint/r1/scene-ack"
     assert k.feedback("r1") == "airint/r1/feedback"
+    assert k.feedback_ack("r1") == "airint/r1/feedback-ack"
+    assert k.feedback_ack() == "airint/*/feedback-ack"
     assert k.status("r1") == "airint/r1/status"
     assert k.alive("r1", "filter") == "airint/alive/r1/filter"
     assert k.annotation() == "airint/base/annotation"

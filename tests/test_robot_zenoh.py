@@ -5,12 +5,13 @@ import signal
 import time
 
 import cv2
+import msgpack
 import numpy as np
 import pytest
 
 from shared.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
-from shared.protocol import Feedback, Keys, ProtocolError, Scene, SceneAck, Status, decode
+from shared.protocol import Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, Status, decode
 from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -133,8 +134,14 @@ def test_malformed_payloads_on_every_key_are_survived(router, frames_dir, tmp_pa
         # a valid message with a wrong image inside
         from shared.protocol import Frame
         put(base.session, KEYS.frame(ROBOT), Frame(ROBOT, 0, time.time(), b"\xff\xd8notajpeg", 10, 10).encode(), "frame")
+        # feedback: truncated, the wrong type, out of range (fseq 0)
+        good = Feedback(ROBOT, 0, "uninteresting", "x", 1, 0, "e").to_wire()
+        for bad in (Feedback(ROBOT, 0, "uninteresting", "x", 1, 0, "e").encode()[:-3],
+                    FeedbackAck(ROBOT, 1, "e").encode(), msgpack.packb({**good, "fseq": 0})):
+            put(base.session, KEYS.feedback(ROBOT), bad, "control")
         # frames are latest-wins, so only some garbage frames reach the decoder; every control one does
-        assert base.wait(lambda: base.filter_counter("bad_messages") >= 2 * len(garbage) + 1, 30), filt.output
+        assert base.wait(lambda: base.filter_counter("bad_messages") >= 2 * len(garbage) + 4, 30), filt.output
+        assert base.filter_counter("feedback_fseq") == 0
         assert filt.alive()
         cam = Service("camera", camera_args(router, frames_dir))
         assert cam.proc.wait(30) == 0
@@ -191,26 +198,59 @@ def test_outbox_survives_filter_kill(router, frames_dir, tmp_path):
         base.close()
 
 
-def test_feedback_over_zenoh_is_applied_once(router, frames_dir, tmp_path):
+def test_feedback_over_zenoh_is_applied_once_in_order_and_acked(router, frames_dir, tmp_path):
     base = ProbeBase(router)
+    acks = Mailbox()
+    ack_sub = subscribe(base.session, KEYS.feedback_ack(ROBOT), acks)
     filt = Service("filter", filter_args(router, tmp_path / "state"), FAST_RESEND)
     try:
         assert filt.wait_for_output("scoring frames", 60), filt.output
         cam = Service("camera", camera_args(router, frames_dir))
         assert cam.proc.wait(30) == 0
-        assert base.wait(lambda: len(base.received) >= 3, 30)
-        seq = base.received[0].seq
-        fb = Feedback(ROBOT, seq, "uninteresting", "verdict-1").encode()
-        for _ in range(3):                              # a re-sent verdict changes nothing more
-            put(base.session, KEYS.feedback(ROBOT), fb, "control")
-        assert base.wait(lambda: base.filter_counter("feedback_applied") == 1, 20), filt.output
+        assert base.wait(lambda: len({s.seq for s in base.received}) >= 3, 30)
+        seqs = sorted({s.seq for s in base.received})[:3]
+        fbs = [Feedback(ROBOT, seq, "uninteresting", f"verdict-{n}", n, 0, "log-1").encode()
+               for n, seq in enumerate(seqs, 1)]
+
+        def ack_fseqs() -> list[int]:
+            return [decode(FeedbackAck, p).fseq for _, p in acks.drain()]
+
+        put(base.session, KEYS.feedback(ROBOT), fbs[2], "control")       # 3 first: it waits for 1 and 2
+        assert acks.wait(10) and ack_fseqs() == [0]
+        assert base.wait(lambda: base.filter_counter("feedback_buffered") == 1, 10), filt.output
+        for f in (fbs[0], fbs[0], fbs[1], fbs[1]):                        # duplicates change nothing more
+            put(base.session, KEYS.feedback(ROBOT), f, "control")
+        got: list[int] = []
+        assert wait_until(lambda: got.extend(ack_fseqs()) or 3 in got, 10), got
+        assert got == sorted(got)                                         # cumulative: never backwards
+        assert base.wait(lambda: base.filter_counter("feedback_applied") == 3
+                         and base.filter_counter("feedback_fseq") == 3, 20), filt.output
         time.sleep(1.0)
-        assert base.filter_counter("feedback_applied") == 1
-        assert f"scene {seq} marked uninteresting" in filt.output
+        assert base.filter_counter("feedback_applied") == 3 and base.filter_counter("feedback_buffered") == 0
+        marks = [filt.output.index(f"scene {seq} marked uninteresting (feedback {n})") for n, seq in enumerate(seqs, 1)]
+        assert marks == sorted(marks), filt.output                        # applied in fseq order
+        put(base.session, KEYS.feedback(ROBOT), fbs[1], "control")        # a lost ack is repaired by the re-send
+        assert acks.wait(10) and ack_fseqs() == [3]
     finally:
         filt.stop(signal.SIGINT)
+        ack_sub.undeclare()
         base.close()
     assert filt.proc.returncode == 0
+    filt = Service("filter", filter_args(router, tmp_path / "state"), FAST_RESEND)   # the position is durable
+    base = ProbeBase(router)
+    acks = Mailbox()
+    ack_sub = subscribe(base.session, KEYS.feedback_ack(ROBOT), acks)
+    try:
+        assert filt.wait_for_output("scoring frames", 60), filt.output
+        time.sleep(0.5)
+        put(base.session, KEYS.feedback(ROBOT), fbs[0], "control")
+        assert acks.wait(10) and [decode(FeedbackAck, p).fseq for _, p in acks.drain()] == [3]
+        assert base.wait(lambda: base.filter_counter("feedback_fseq") == 3, 10)
+        assert base.filter_counter("feedback_applied") == 3
+    finally:
+        filt.stop(signal.SIGINT)
+        ack_sub.undeclare()
+        base.close()
 
 
 def test_scenes_wait_while_the_base_is_away_then_best_first(router, frames_dir, tmp_path):

@@ -138,6 +138,7 @@ def test_uninteresting_is_stored_then_sent_to_the_robot(client, store, publisher
     assert (v["verdict"], v["repeated"], v["published"], v["annotation"]) == ("uninteresting", False, True, None)
     [fb] = publisher.feedback_sent
     assert (fb.robot, fb.seq, fb.verdict, fb.id) == ("robot1", 2, "uninteresting", v["id"])
+    assert (fb.fseq, fb.acked, fb.epoch) == (1, 0, store.feedback_epoch)   # the robot's first verdict
     assert store.scene(ids[2]).status == "uninteresting"
     assert client.get(f"/api/scenes/{ids[2]}").json()["verdict_id"] == v["id"]
     assert [s["seq"] for s in client.get("/api/scenes").json()["scenes"]] == [1]
@@ -278,8 +279,11 @@ def test_redelivery_when_a_robot_or_the_trainer_appears(client, store, publisher
     client.post(f"/api/scenes/{ids[3]}/verdict", json={"verdict": "interesting", "boxes": [box(1, 1, 5, 5)]})
     fresh = RecordingPublisher()
     assert redeliver(store, fresh, "robot1", "filter", feedback_limit=1) == 1
-    assert [(f.robot, f.seq) for f in fresh.feedback_sent] == [("robot1", 2)]          # newest first kept
+    assert [(f.robot, f.seq, f.fseq) for f in fresh.feedback_sent] == [("robot1", 1, 1)]   # unacked, oldest first
     assert redeliver(store, fresh, "robot1", "filter", feedback_limit=100) == 2
+    store.ack_feedback("robot1", 1)                                                   # the robot acked the first
+    assert redeliver(store, fresh, "robot1", "filter", feedback_limit=100) == 1
+    assert [(f.seq, f.fseq, f.acked) for f in fresh.feedback_sent[-1:]] == [(2, 2, 1)]
     assert redeliver(store, fresh, "robot2", "filter", feedback_limit=100) == 0
     assert redeliver(store, fresh, "robot1", "camera", feedback_limit=100) == 0
     assert redeliver(store, fresh, "base", "trainer", feedback_limit=1) == 1

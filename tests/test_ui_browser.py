@@ -187,3 +187,83 @@ def test_operator_judges_and_annotates_in_the_browser(chromium, base_processes, 
         for s in subs:
             s.undeclare()
         robot.close()
+
+
+@pytest.fixture
+def base_with_link(zenoh_router, tmp_path):
+    """A real link control API (what `airint link relay` serves) and `airint base inbox` + `airint ui`
+    with ``--link-control`` pointing at it."""
+    from services.link.control import LinkControl, serve_control
+
+    control = LinkControl(seed=1)
+    control_port, port = free_port(), free_port()
+    server = serve_control(control, "127.0.0.1", control_port)
+    common = ["--connect", zenoh_router, "--data-dir", str(tmp_path / "base")]
+    procs = [Service("inbox", ["base", "inbox", *common]),
+             Service("ui", ["ui", *common, "--port", str(port), "--link-control", f"127.0.0.1:{control_port}"])]
+    url = f"http://127.0.0.1:{port}"
+    try:
+        def ui_up():
+            try:
+                return httpx.get(f"{url}/api/status", timeout=1).json()["inbox"]["up"]
+            except (httpx.HTTPError, ValueError, KeyError):
+                return False
+
+        if not wait_until(ui_up, 40, period=0.2):
+            pytest.fail("inbox/ui did not start:\n" + "\n".join(f"--- {p.name}\n{p.output}" for p in procs))
+        yield url, zenoh_router, control, server
+    finally:
+        server.shutdown()
+        server.server_close()
+        for p in procs:
+            p.stop(timeout=10)
+        for p in procs:
+            assert "Traceback" not in p.output, f"{p.name} crashed:\n{p.output}"
+
+
+def test_link_panel_shows_and_changes_the_link(chromium, base_with_link, tmp_path):
+    url, endpoint, control, server = base_with_link
+    robot = open_session(base_cfg(tmp_path, endpoint)["zenoh"])
+    token = robot.liveliness().declare_token(KEYS.alive(ROBOT, "filter"))
+    put(robot, KEYS.status(ROBOT), Status(ROBOT, "filter", time.time(), 5.0, {"outbox_count": 0}).encode(), "status")
+    card = '#links .link-card[data-link="link"]'
+
+    def link_state_is(text):
+        page.wait_for_function(f"() => document.querySelector('{card} .link-state')?.textContent === '{text}'"
+                               f" && document.querySelector('#robots .robot-link')?.textContent === '{text}'")
+
+    try:
+        page = chromium.new_page(viewport={"width": 1280, "height": 800})
+        page.set_default_timeout(10_000)
+        console_errors = []
+        page.on("pageerror", lambda e: console_errors.append(str(e)))
+        page.goto(url)
+        page.wait_for_selector("#live.live")
+        link_state_is("up")                                        # the panel and the robot's indicator
+        assert "every robot" in page.locator(f"{card} .link-summary").text_content()
+
+        page.click(f"{card} .link-down")
+        link_state_is("down")
+        assert control.settings.up is False                        # the real link went down
+
+        page.fill(f"{card} .link-loss", "30")
+        page.fill(f"{card} .link-delay", "100")
+        page.click(f"{card} .link-apply")
+        page.click(f"{card} .link-up")
+        link_state_is("impaired")
+        s = control.settings
+        assert (s.up, s.loss_pct, s.delay_ms) == (True, 30.0, 100.0)
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "ui-link.png"))
+
+        server.shutdown()                                          # the emulator goes away: the page says so
+        server.server_close()
+        link_state_is("unreachable")
+        page.click(f"{card} .link-down")
+        page.wait_for_selector("#toast.err")
+        assert "not reachable" in page.locator("#toast").text_content()
+        assert console_errors == []
+        page.close()
+    finally:
+        token.undeclare()
+        robot.close()

@@ -20,7 +20,9 @@ from fastapi.staticfiles import StaticFiles
 
 from shared.bus import open_session
 from shared.protocol import Keys
-from services.annotator_ui.publisher import Publisher, Redelivery, ZenohPublisher
+from services.annotator_ui.links import LinkTarget, parse_link_controls
+from services.annotator_ui.links import router as links_router
+from services.annotator_ui.publisher import FeedbackSync, Publisher, Redelivery, ZenohPublisher
 from services.annotator_ui.routers import ROUTERS, STATIC, LiveSettings
 from services.base.store import Store
 from services.runtime import start_service, stop_event
@@ -49,13 +51,16 @@ async def validation_error(_request: Request, exc: RequestValidationError) -> JS
     return JSONResponse(status_code=422, content={"detail": json_safe(jsonable_encoder(exc.errors()))})
 
 
-def create_app(store: Store, publisher: Publisher, settings: LiveSettings | None = None) -> FastAPI:
-    """The FastAPI app on ``store`` and ``publisher`` (tests pass a recorder as publisher)."""
+def create_app(store: Store, publisher: Publisher, settings: LiveSettings | None = None,
+               links: list[LinkTarget] | None = None) -> FastAPI:
+    """The FastAPI app on ``store`` and ``publisher`` (tests pass a recorder as publisher);
+    ``links``: the link emulators' control APIs the link panel drives (``ui.link_controls``)."""
     app = FastAPI(title="AirInteraction base station", version="1", description=DESCRIPTION)
     app.state.store, app.state.publisher = store, publisher
     app.state.settings = settings or LiveSettings()
+    app.state.links = list(links or [])
     app.add_exception_handler(RequestValidationError, validation_error)
-    for router in ROUTERS:
+    for router in (*ROUTERS, links_router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     return app
@@ -67,13 +72,15 @@ def main(cfg) -> int:
     keys, ui = Keys(cfg["bus"]["prefix"]), cfg["ui"]
     settings = LiveSettings(poll_s=ui["live_poll_s"], status_period_s=cfg["runtime"]["status_period_s"],
                             stale_after_s=max(5.0, 3 * cfg["runtime"]["status_period_s"]))
+    links = parse_link_controls(ui["link_controls"])
     store = Store(cfg["base"]["data_dir"])
     try:
         with open_session(cfg["zenoh"]) as session:
             publisher = ZenohPublisher(session, keys)
             token = session.liveliness().declare_token(keys.alive("base", "ui"))
             redelivery = Redelivery(session, keys, store, publisher, ui["redeliver"])
-            server = uvicorn.Server(uvicorn.Config(create_app(store, publisher, settings), host=ui["host"],
+            sync = FeedbackSync(session, keys, store, publisher, ui["feedback_resend_s"], ui["redeliver"])
+            server = uvicorn.Server(uvicorn.Config(create_app(store, publisher, settings, links), host=ui["host"],
                                                    port=ui["port"], log_config=None, access_log=False,
                                                    lifespan="off", log_level=cfg["runtime"]["log_level"].lower()))
             log.info("serving %s on http://%s:%d (API docs at /docs)", store.root, ui["host"], ui["port"])
@@ -83,6 +90,7 @@ def main(cfg) -> int:
                 if not stop.is_set():  # a stop that came while the session was opening
                     server.run()
             finally:
+                sync.close()
                 redelivery.close()
                 token.undeclare()
     finally:

@@ -25,7 +25,7 @@ from services.annotator_ui.formats import FormatError, ParsedImage
 from services.annotator_ui.models import (ID_PATTERN, AnnotationOut, ClassOut, ImportResult, SceneDetail,
                                           SceneOut, ScenePage, Skipped, StatusPanel, VerdictIn, VerdictOut,
                                           boxes_outside_image, build_status)
-from services.annotator_ui.publisher import Publisher, annotation_message, feedback_message, publish_safely
+from services.annotator_ui.publisher import Publisher, annotation_message, publish_feedback, publish_safely
 from services.base.store import (Cursor, Decision, ImportItem, LabeledBox, SceneNotFound, Store, StoredScene,
                                  VerdictConflict)
 
@@ -131,7 +131,7 @@ def post_verdict(scene_id: int, body: VerdictIn, store: StoreDep, publisher: Pub
     except VerdictConflict as e:
         raise HTTPException(409, str(e)) from None
     if decision.verdict.verdict == "uninteresting":
-        published = publish_safely(publisher.feedback, feedback_message(decision.verdict, scene.robot, scene.seq))
+        published = publish_feedback(store, publisher, decision.verdict)
     else:
         published = publish_safely(publisher.annotation, annotation_message(decision.annotation))
     if not decision.repeated:

@@ -2,7 +2,8 @@
 
 Layout under the data directory (``[base] data_dir``)::
 
-    base.sqlite                      scenes, verdicts, annotations, boxes, classes, robot state
+    base.sqlite                      scenes, verdicts, annotations, boxes, classes, robot state,
+                                     the per-robot feedback log and its acks
     images/{robot}/{seq:010d}.jpg    the scene JPEGs exactly as the robot sent them
     images/_import/{seq}.{ext}       images that came with ``POST /api/import``
 
@@ -31,7 +32,7 @@ from typing import Iterable, Sequence
 from shared.protocol import Scene
 
 DB_NAME = "base.sqlite"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2             # 2: the feedback log (fseq per robot), its acks, meta
 IMPORT_ROBOT = "_import"        # the "robot" of imported images (a valid id that no robot uses)
 STATUSES = ("pending", "interesting", "uninteresting")
 
@@ -65,6 +66,18 @@ CREATE TABLE IF NOT EXISTS verdicts (
     verdict TEXT NOT NULL CHECK (verdict IN ('interesting', 'uninteresting')),
     stamp REAL NOT NULL
 );
+CREATE TABLE IF NOT EXISTS feedback (       -- the "uninteresting" verdicts each robot must apply, in order
+    robot TEXT NOT NULL,
+    fseq INTEGER NOT NULL,                 -- 1, 2, 3, ... per robot, in decision order (Feedback.fseq)
+    verdict_id TEXT NOT NULL UNIQUE REFERENCES verdicts (id),
+    PRIMARY KEY (robot, fseq)
+);
+CREATE TABLE IF NOT EXISTS feedback_acks (  -- the highest fseq each robot's filter acknowledged
+    robot TEXT PRIMARY KEY,
+    acked INTEGER NOT NULL,
+    changed REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS classes (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     name TEXT NOT NULL UNIQUE,
@@ -265,6 +278,17 @@ class Store:
         with self._lock:
             self.db.executescript(SCHEMA)
             self.db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        with self._tx():
+            row = self.db.execute("SELECT value FROM meta WHERE key = 'feedback_epoch'").fetchone()
+            if row is None:  # a new verdict log: robots that applied another one's fseqs start over
+                self.db.execute("INSERT INTO meta VALUES ('feedback_epoch', ?)", (uuid.uuid4().hex,))
+            # verdicts stored before the feedback log existed (schema 1) join it in decision order
+            for r in self.db.execute(
+                    "SELECT v.id, s.robot FROM verdicts v JOIN scenes s ON s.id = v.scene_id WHERE v.verdict ="
+                    " 'uninteresting' AND s.robot != ? AND v.id NOT IN (SELECT verdict_id FROM feedback)"
+                    " ORDER BY v.n", (IMPORT_ROBOT,)).fetchall():
+                self._append_feedback(r["robot"], r["id"])
+            self.feedback_epoch = self.db.execute("SELECT value FROM meta WHERE key = 'feedback_epoch'").fetchone()[0]
 
     def close(self) -> None:
         with self._lock:
@@ -381,6 +405,8 @@ class Store:
             self.db.execute("UPDATE scenes SET status = ? WHERE id = ?", (verdict, scene_id))
             if verdict == "interesting":
                 self._insert_annotation(vid, scene_id, boxes, now, "operator")
+            elif scene["robot"] != IMPORT_ROBOT:
+                self._append_feedback(scene["robot"], vid)
         return Decision(StoredVerdict(vid, scene_id, verdict, now), self.annotation(vid), repeated=False)
 
     def _class_id(self, name: str, now: float, created: list[str] | None = None) -> int:
@@ -443,14 +469,57 @@ class Store:
                                    "ON b.class_id = c.id GROUP BY c.id ORDER BY c.name").fetchall()
         return [(int(r[0]), r[1], int(r[2])) for r in rows]
 
-    def recent_feedback(self, robot: str, limit: int) -> list[tuple[StoredVerdict, int]]:
-        """The robot's newest "uninteresting" verdicts with their scene seq, oldest first."""
+    # -- the feedback log: every robot's "uninteresting" verdicts, numbered, until acked ----------
+    def _append_feedback(self, robot: str, verdict_id: str) -> int:
+        """Number a verdict for its robot (inside the caller's transaction: fseqs stay contiguous)."""
+        fseq = self.db.execute("SELECT COALESCE(MAX(fseq), 0) + 1 FROM feedback WHERE robot = ?",
+                               (robot,)).fetchone()[0]
+        self.db.execute("INSERT INTO feedback (robot, fseq, verdict_id) VALUES (?, ?, ?)", (robot, fseq, verdict_id))
+        return int(fseq)
+
+    _FEEDBACK_SQL = ("SELECT f.robot, f.fseq, s.seq, v.id, v.scene_id, v.verdict, v.stamp FROM feedback f "
+                     "JOIN verdicts v ON v.id = f.verdict_id JOIN scenes s ON s.id = v.scene_id")
+
+    def feedback_entry(self, verdict_id: str) -> tuple[StoredVerdict, str, int, int] | None:
+        """``(verdict, robot, scene seq, fseq)`` of a verdict in the feedback log; None if not in it."""
+        with self._lock:
+            r = self.db.execute(f"{self._FEEDBACK_SQL} WHERE f.verdict_id = ?", (verdict_id,)).fetchone()
+        return (StoredVerdict(r["id"], r["scene_id"], r["verdict"], r["stamp"]), r["robot"], int(r["seq"]),
+                int(r["fseq"])) if r else None
+
+    def unacked_feedback(self, robot: str, limit: int) -> list[tuple[StoredVerdict, int, int]]:
+        """The robot's verdicts above its acked fseq, oldest first: ``(verdict, scene seq, fseq)``."""
+        with self._lock:
+            rows = self.db.execute(f"{self._FEEDBACK_SQL} WHERE f.robot = ? AND f.fseq > ? ORDER BY f.fseq LIMIT ?",
+                                   (robot, self.feedback_acked(robot), limit)).fetchall()
+        return [(StoredVerdict(r["id"], r["scene_id"], r["verdict"], r["stamp"]), int(r["seq"]), int(r["fseq"]))
+                for r in rows]
+
+    def robots_with_unacked_feedback(self) -> list[str]:
         with self._lock:
             rows = self.db.execute(
-                "SELECT v.*, s.seq FROM verdicts v JOIN scenes s ON s.id = v.scene_id WHERE s.robot = ? "
-                "AND v.verdict = 'uninteresting' ORDER BY v.n DESC LIMIT ?", (robot, limit)).fetchall()
-        return [(StoredVerdict(r["id"], r["scene_id"], r["verdict"], r["stamp"]), int(r["seq"]))
-                for r in reversed(rows)]
+                "SELECT f.robot FROM feedback f LEFT JOIN feedback_acks a ON a.robot = f.robot "
+                "GROUP BY f.robot HAVING MAX(f.fseq) > COALESCE(MAX(a.acked), 0) ORDER BY f.robot").fetchall()
+        return [r[0] for r in rows]
+
+    def feedback_acked(self, robot: str) -> int:
+        with self._lock:
+            row = self.db.execute("SELECT acked FROM feedback_acks WHERE robot = ?", (robot,)).fetchone()
+        return int(row[0]) if row else 0
+
+    def ack_feedback(self, robot: str, fseq: int, now: float | None = None) -> bool:
+        """The robot applied every verdict up to ``fseq``. Only moves forward, never past the log's
+        end; returns True if the acked fseq moved."""
+        now = time.time() if now is None else now
+        with self._tx():
+            top = self.db.execute("SELECT COALESCE(MAX(fseq), 0) FROM feedback WHERE robot = ?",
+                                  (robot,)).fetchone()[0]
+            fseq = min(int(fseq), int(top))
+            cur = self.db.execute(
+                "INSERT INTO feedback_acks (robot, acked, changed) VALUES (?, ?, ?) ON CONFLICT (robot) DO UPDATE "
+                "SET acked = excluded.acked, changed = excluded.changed WHERE excluded.acked > acked",
+                (robot, fseq, now)) if fseq > 0 else None
+            return bool(cur is not None and cur.rowcount)
 
     # -- import ----------------------------------------------------------------------------
     def import_annotations(self, items: Iterable[ImportItem], now: float | None = None) -> ImportOutcome:

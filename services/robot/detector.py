@@ -2,9 +2,11 @@
 
 Base checkpoint + the latest head, one thread, latest frame only (never a backlog). A head from
 ``{p}/model/head`` is applied between frames, whole, and only if its model id is ours and its
-version is newer; otherwise the reason is logged. At start (and on every reconnect of the
-trainer) the head key is queried so the robot does not wait for the next periodic put.
-Detections go to ``{p}/{robot}/detections``.
+version is newer; otherwise the reason is logged. The head key is queried at start, on every
+reappearance of the trainer's token, as soon as ``{p}/base/trainer/status`` announces a newer
+head_version than the applied one, and every ``detector.head_requery_s`` while it stays behind:
+after an outage the trainer's token does not always reappear on the robot side, and a put sent
+into a dead link is lost. Detections go to ``{p}/{robot}/detections``.
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ import zenoh
 from shared.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, subscribe
 from shared.detector import detect, last_layer, load_checkpoint, model_id
 from shared.headsync import HeadRejected, apply_head
-from shared.protocol import Detections, HeadUpdate, Keys, ProtocolError, decode
+from shared.protocol import Detections, HeadUpdate, Keys, ProtocolError, TrainerStatus, decode
 from services.robot.camera import decode_frame
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
@@ -33,6 +35,7 @@ class OnboardDetector:
         self.base_classes = set(last_layer(model).class_names)
         self.score_thresh = score_thresh
         self.head_version = 0
+        self.head_applied_at = 0.0  # Unix time the current head was applied (0: none yet)
         self.frames = self.heads_applied = self.heads_rejected = 0
         self.bad = Rejections(log)
         self.last_reject = ""
@@ -53,6 +56,7 @@ class OnboardDetector:
             self.last_reject = str(e)
             return False
         self.head_version = msg.version
+        self.head_applied_at = time.time()
         self.heads_applied += 1
         log.info("head v%d applied: classes %s", msg.version, last_layer(self.model).class_names)
         return True
@@ -76,8 +80,47 @@ class OnboardDetector:
 
     def counters(self) -> dict:
         return {"frames_detected": self.frames, "head_version": self.head_version,
-                "heads_applied": self.heads_applied, "heads_rejected": self.heads_rejected,
-                "bad_messages": self.bad.total, "model_id": self.model_id}
+                "head_applied_at": self.head_applied_at, "heads_applied": self.heads_applied,
+                "heads_rejected": self.heads_rejected, "bad_messages": self.bad.total, "model_id": self.model_id}
+
+
+class HeadFollower:
+    """When to query the trainer's head, from its announced status (pure: clock passed in).
+
+    ``on_status`` records the trainer's latest head_version (ignored for another model: its heads
+    would be refused); ``due`` says whether to ask now: at once for a version not asked for yet,
+    then every ``requery_s`` while the applied version is still behind.
+    """
+
+    def __init__(self, core: OnboardDetector, requery_s: float):
+        self.core, self.requery_s = core, requery_s
+        self.announced = 0          # newest head_version the trainer's status announced
+        self.asked_for = 0          # the announced version the last query was sent for
+        self.last_query = float("-inf")
+        self.queries = 0
+
+    def on_status(self, key: str, payload: bytes) -> None:
+        try:
+            st = decode(TrainerStatus, payload)
+        except ProtocolError as e:
+            self.core.bad.reject("trainer_status", key, e)
+            return
+        if st.model_id and st.model_id != self.core.model_id:
+            return
+        self.announced = max(self.announced, st.head_version)
+
+    @property
+    def behind(self) -> bool:
+        return self.announced > self.core.head_version
+
+    def due(self, now: float) -> bool:
+        if not self.behind:
+            return False
+        return self.announced > self.asked_for or now - self.last_query >= self.requery_s
+
+    def asked(self, now: float) -> None:
+        self.asked_for, self.last_query = max(self.asked_for, self.announced), now
+        self.queries += 1
 
 
 def core_from_config(cfg) -> OnboardDetector:
@@ -90,7 +133,8 @@ def core_from_config(cfg) -> OnboardDetector:
 def run(cfg, stop, core: OnboardDetector | None = None) -> int:
     robot, keys = cfg["bus"]["robot_id"], Keys(cfg["bus"]["prefix"])
     core = core or core_from_config(cfg)
-    frames, heads, trainer_up = LatestSlot(), Mailbox(100), Mailbox(100)
+    frames, heads, trainer_up, trainer_status = LatestSlot(), Mailbox(100), Mailbox(100), LatestSlot()
+    follower = HeadFollower(core, cfg["detector"]["head_requery_s"])
 
     def on_reply(reply: zenoh.Reply) -> None:  # copy and return
         if reply.ok is not None:
@@ -102,17 +146,30 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
 
     with open_session(cfg["zenoh"]) as session:
         subs = [subscribe(session, keys.frame(robot), frames), subscribe(session, keys.head(), heads),
+                subscribe(session, keys.trainer_status(), trainer_status),
                 session.liveliness().declare_subscriber(keys.alive("base", "trainer"), on_token, history=True)]
         pub = declare_publisher(session, keys.detections(robot), "status")
         token = session.liveliness().declare_token(keys.alive(robot, "detector"))
         status = StatusReporter(session, keys, robot, "detector", cfg["runtime"]["status_period_s"])
         timeout = cfg["detector"]["head_query_timeout_s"]
         session.get(keys.head(), on_reply, timeout=timeout)
+        follower.asked(time.monotonic())
         meter = RateMeter()
         log.info("model %s; frames of %s; head from %s", core.model_id, keys.frame(robot), keys.head())
         while not stop.is_set():
-            if trainer_up.drain():  # the trainer (re)appeared: pull its latest head
-                session.get(keys.head(), on_reply, timeout=timeout)
+            st = trainer_status.take()
+            if st is not None:
+                follower.on_status(*st)
+            now = time.monotonic()
+            reappeared, due = bool(trainer_up.drain()), follower.due(now)
+            if reappeared or due:  # the trainer (re)appeared or announces a newer head: pull its latest
+                if reappeared:
+                    log.info("trainer token seen: querying its head (applied v%d)", core.head_version)
+                elif follower.announced > follower.asked_for:
+                    log.info("trainer announces head v%d (applied v%d): querying it", follower.announced,
+                             core.head_version)
+                session.get(keys.head(), on_reply, timeout=timeout)  # returns at once; replies go to `heads`
+                follower.asked(now)
             for key, payload in heads.drain():  # between frames: a frame never sees half a head
                 core.on_head(key, payload)
             item = frames.take(timeout=0.05)
@@ -121,7 +178,8 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
                 if det is not None:
                     pub.put(det.encode())
                     meter.tick()
-            status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced})
+            status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced,
+                                                "head_announced": follower.announced, "head_queries": follower.queries})
         token.undeclare()
         for s in subs:
             s.undeclare()

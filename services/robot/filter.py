@@ -3,7 +3,8 @@
 Frames arrive latest-wins; each is read against and written into the visual memory; selected
 scenes go to the durable outbox, which sends them (highest score first) until acked. An
 "uninteresting" verdict writes that scene's features into the memory again, so similar scenes
-score lower from then on.
+score lower from then on; verdicts are applied in the operator's order and acked cumulatively
+(``services/robot/feedback.py``).
 """
 from __future__ import annotations
 
@@ -18,8 +19,9 @@ import zenoh
 
 from shared.bus import LatestSlot, Mailbox, RateMeter, open_session, put, subscribe
 from shared.interest import InterestScorer
-from shared.protocol import Detections, Feedback, Keys, ProtocolError, Scene, SceneAck, decode
+from shared.protocol import Detections, Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, decode
 from shared.selection import make_selector
+from services.robot.feedback import FeedbackOrder
 from services.robot.outbox import Outbox, PendingScene
 from services.robot.camera import decode_frame
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
@@ -37,6 +39,8 @@ class RobotFilter:
         self.select = make_selector(f["threshold_mode"], f["threshold"], f["target_ratio"],
                                     f["ratio_window"], f["warmup_frames"])
         self.feedback_writes = f["feedback_writes"]
+        self.feedback = FeedbackOrder(outbox, self.robot, self._apply_verdict, f["feedback_buffer"])
+        self.ack_due = False  # a verdict arrived: publish the cumulative feedback ack
         self.memory_path = memory_path
         self.bad = Rejections(log)
         self.frames_scored = 0
@@ -116,22 +120,30 @@ class RobotFilter:
             self.outbox.ack(ack.seq)
 
     def on_feedback(self, key: str, payload: bytes) -> bool:
-        """Apply an "uninteresting" verdict once (ids make re-sent verdicts harmless)."""
+        """Take an "uninteresting" verdict: applied once, in fseq order (later ones wait for the
+        gap to fill). True if this message made any verdict take effect."""
         try:
             fb = decode(Feedback, payload)
         except ProtocolError as e:
             self.bad.reject("feedback", key, e)
             return False
-        if fb.robot != self.robot or self.outbox.feedback_applied(fb.id):
+        if fb.robot != self.robot:
             return False
+        self.ack_due = True  # duplicates too: their ack may have been lost
+        return bool(self.feedback.offer(fb))
+
+    def feedback_ack(self) -> FeedbackAck | None:
+        self.ack_due = False
+        return self.feedback.ack()
+
+    def _apply_verdict(self, fb: Feedback) -> bool:
         features = self.outbox.features(fb.seq)
         if features is None:
             log.warning("feedback %s for scene %d: its features are no longer kept; ignored", fb.id, fb.seq)
-            self.outbox.record_feedback(fb.id, fb.seq)
             return False
         self.scorer.learn_uninteresting(features, self.feedback_writes)
-        self.outbox.record_feedback(fb.id, fb.seq)
-        log.info("scene %d marked uninteresting: written into memory %d times", fb.seq, self.feedback_writes)
+        log.info("scene %d marked uninteresting (feedback %d): written into memory %d times", fb.seq, fb.fseq,
+                 self.feedback_writes)
         return True
 
     base_online = True  # main() starts it False until the base inbox's liveliness token is seen
@@ -163,7 +175,7 @@ class RobotFilter:
     def counters(self) -> dict:
         c = {"frames_scored": self.frames_scored, "outbox_count": len(self.outbox),
              "outbox_bytes": self.outbox.nbytes, "memory_size": self.scorer.memory.n,
-             "last_score": self.last_score, "bad_messages": self.bad.total}
+             "last_score": self.last_score, "bad_messages": self.bad.total, **self.feedback.counters()}
         threshold = getattr(self.select, "threshold", None)
         if threshold is not None and np.isfinite(threshold):
             c["threshold"] = threshold
@@ -191,6 +203,7 @@ def main(cfg) -> int:
     # Scenes are put from their own thread: a reliable put on a congested or dead link blocks, and
     # the filter must keep scoring (and selecting) frames meanwhile.
     sender, sending = ThreadPoolExecutor(1, thread_name_prefix="scene-sender"), None
+    acker, acking = ThreadPoolExecutor(1, thread_name_prefix="feedback-acker"), None  # same reason
     with open_session(cfg["zenoh"]) as session:
         subs = [subscribe(session, keys.frame(robot), frames),
                 subscribe(session, keys.scene_ack(robot), control),
@@ -208,6 +221,12 @@ def main(cfg) -> int:
             except Exception as e:  # the outbox re-sends after its timeout; the sender must live on
                 log_.warning("sending scenes failed (%s); they will be re-sent", e)
 
+        def put_ack(ack: FeedbackAck) -> None:
+            try:
+                put(session, keys.feedback_ack(robot), ack.encode(), "control")
+            except Exception as e:  # the base re-sends what it has no ack for; the next ack repairs it
+                log_.warning("sending the feedback ack failed (%s)", e)
+
         token = session.liveliness().declare_token(keys.alive(robot, "filter"))
         status = StatusReporter(session, keys, robot, "filter", cfg["runtime"]["status_period_s"])
         meter, last_snapshot = RateMeter(), time.monotonic()
@@ -219,6 +238,9 @@ def main(cfg) -> int:
                 core.on_base_alive(sign == b"+")
             for key, payload in control.drain():
                 (core.on_ack if key.endswith("scene-ack") else core.on_feedback)(key, payload)
+            if core.ack_due and (acking is None or acking.done()):
+                ack = core.feedback_ack()
+                acking = acker.submit(put_ack, ack) if ack else None
             item = frames.take(timeout=0.05)
             if item is not None:
                 core.on_frame(*item)
@@ -235,6 +257,7 @@ def main(cfg) -> int:
         for s in subs:
             s.undeclare()
         sender.shutdown(wait=False, cancel_futures=True)
+        acker.shutdown(wait=False, cancel_futures=True)
     log_.info("stopped; %d scenes wait in the outbox", len(outbox))
     outbox.close()
     return 0

@@ -4,8 +4,9 @@ Bounded by count and bytes; when full it evicts the lowest score (so the most in
 survive a long outage); sends the highest score first, at most ``in_flight`` unacked at a time;
 re-sends a scene whose ack did not come within ``resend_timeout_s``. It lives in SQLite (WAL), so
 a robot restart loses nothing. The same database keeps the features of recently sent scenes (a
-verdict may come long after the ack) and the ids of applied verdicts (a re-sent verdict is
-applied once).
+verdict may come long after the ack), the ids of applied verdicts (a re-sent verdict is
+applied once) and the feedback position: the base's verdict log (epoch) and the last fseq
+applied from it (verdicts are applied in fseq order, services/robot/feedback.py).
 
 Owned by one thread: the filter's worker. Not thread-safe by design.
 """
@@ -42,6 +43,8 @@ CREATE TABLE IF NOT EXISTS features (
     seq INTEGER PRIMARY KEY, shape TEXT NOT NULL, data BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS applied_feedback (id TEXT PRIMARY KEY, seq INTEGER NOT NULL, applied REAL NOT NULL);
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS feedback_position (
+    one INTEGER PRIMARY KEY CHECK (one = 1), epoch TEXT NOT NULL, fseq INTEGER NOT NULL);
 """
 
 
@@ -192,6 +195,30 @@ class Outbox:
     def feedback_applied(self, feedback_id: str) -> bool:
         return self.db.execute("SELECT 1 FROM applied_feedback WHERE id = ?", (feedback_id,)).fetchone() is not None
 
-    def record_feedback(self, feedback_id: str, seq: int) -> None:
-        self.db.execute("INSERT OR IGNORE INTO applied_feedback VALUES (?, ?, ?)", (feedback_id, seq, time.time()))
-        self._bump("feedback_applied")
+    def record_feedback(self, feedback_id: str, seq: int) -> bool:
+        """Remember an applied verdict id; False if it was already known."""
+        cur = self.db.execute("INSERT OR IGNORE INTO applied_feedback VALUES (?, ?, ?)", (feedback_id, seq, time.time()))
+        if cur.rowcount:
+            self._bump("feedback_applied")
+        return bool(cur.rowcount)
+
+    # -- feedback position: the base's verdict log and the last fseq applied from it ----------------
+    def feedback_position(self) -> tuple[str, int]:
+        """``(epoch, fseq)``; ``("", 0)`` before the first verdict."""
+        row = self.db.execute("SELECT epoch, fseq FROM feedback_position WHERE one = 1").fetchone()
+        return (row[0], int(row[1])) if row else ("", 0)
+
+    def set_feedback_position(self, epoch: str, fseq: int) -> None:
+        self.db.execute("INSERT OR REPLACE INTO feedback_position VALUES (1, ?, ?)", (epoch, int(fseq)))
+
+    def feedback_done(self, feedback_id: str, seq: int, epoch: str, fseq: int) -> bool:
+        """Record verdict ``feedback_id`` and move the position to ``fseq``, in one transaction."""
+        self.db.execute("BEGIN")
+        try:
+            new = self.record_feedback(feedback_id, seq)
+            self.set_feedback_position(epoch, fseq)
+            self.db.execute("COMMIT")
+        except BaseException:
+            self.db.execute("ROLLBACK")
+            raise
+        return new

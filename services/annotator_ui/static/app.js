@@ -13,7 +13,7 @@ const el = {
   stage: $("stage"), label: $("label"), classes: $("classes"), boxList: $("box-list"), toast: $("toast"),
   metaScene: $("meta-scene"), metaScore: $("meta-score"), metaTime: $("meta-time"), metaWaiting: $("meta-waiting"),
   live: $("live"), robotsBar: $("robots-bar"), trainerBar: $("trainer-bar"), robots: $("robots"),
-  trainer: $("trainer"), base: $("base"),
+  trainer: $("trainer"), base: $("base"), links: $("links"),
 };
 
 const state = {
@@ -26,6 +26,7 @@ const state = {
   drag: null,            // box being dragged, image px
   busy: false,           // a verdict request is in flight
   attempt: null,         // {sceneId, verdict, id}: a retry reuses the id (idempotent)
+  links: [],             // LinkOut of every configured link emulator (GET /api/links)
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -356,6 +357,7 @@ function skip() {
 // ---------------------------------------------------------------------------------------------
 document.addEventListener("keydown", (ev) => {
   if (ev.isComposing) return;
+  if (ev.target.closest && ev.target.closest("#links")) return;  // the link panel's own inputs and buttons
   const typing = ev.target === el.label;
   const plain = !ev.ctrlKey && !ev.metaKey && !ev.altKey;
   if (state.mode === "view") {
@@ -389,7 +391,9 @@ function dot(on, title) { return h("span", {class: `dot ${on ? "on" : "off"}`, t
 
 function renderStatus(st) {
   el.robotsBar.replaceChildren(...st.robots.map((r) => h("span", {class: `chip ${r.online ? "" : "off"}`},
-    dot(r.online, r.online ? "online" : "offline"), `${r.robot} · ${r.link} · ${r.pending} pending`)));
+    dot(r.online, r.online ? "online" : "offline"), `${r.robot} · ${r.link} · ${r.pending} pending` +
+      state.links.filter((l) => (l.robot === null || l.robot === r.robot) && l.state !== "up")
+        .map((l) => ` · radio ${l.state}`).join(""))));
   if (!st.robots.length) el.robotsBar.append(h("span", {class: "chip off", text: "no robot yet"}));
 
   el.robots.replaceChildren(...st.robots.map((r) => h("div", {class: "robot"},
@@ -402,8 +406,10 @@ function renderStatus(st) {
       h("dt", {text: "last heard"}), h("dd", {text: ago(r.last_seen_s)}),
       h("dt", {text: "pending here"}), h("dd", {text: String(r.pending)}),
       h("dt", {text: "outbox"}), h("dd", {text: r.outbox === null ? "—" : `${r.outbox} unacked`}),
-      h("dt", {text: "model"}), h("dd", {text: r.model_version === null ? "no detector head yet" : `head v${r.model_version}`})))));
+      h("dt", {text: "model"}), h("dd", {text: r.model_version === null ? "no detector head yet" : `head v${r.model_version}`}),
+      h("dt", {text: "radio link"}), h("dd", {class: "robot-link", "data-robot": r.robot})))));
   if (!st.robots.length) el.robots.replaceChildren(h("p", {class: "muted", text: "No robot seen yet."}));
+  renderRobotLinks();
 
   const t = st.trainer;
   if (!t) {
@@ -434,6 +440,84 @@ function renderStatus(st) {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Link panel: the link emulators' state and controls, through the UI's /api/links proxy
+// ---------------------------------------------------------------------------------------------
+const LINK_POLL_MS = 2000;
+
+function linkSummary(l) {
+  if (!l.reachable) return "control not reachable";
+  const s = l.settings;
+  const parts = [`loss ${s.loss_pct} %`, `delay ${s.delay_ms}±${s.jitter_ms} ms`,
+                 s.rate_kbit ? `${s.rate_kbit} kbit/s` : "rate unlimited"];
+  if (l.connections !== null) parts.push(`${l.connections} connection${l.connections === 1 ? "" : "s"}`);
+  if (l.schedule && l.schedule.running) parts.push("schedule running");
+  return parts.join(" · ");
+}
+
+function renderRobotLinks() {
+  for (const dd of el.robots.querySelectorAll(".robot-link")) {
+    const mine = state.links.filter((l) => l.robot === null || l.robot === dd.dataset.robot);
+    dd.replaceChildren(...(mine.length ? mine.map((l) => h("span", {class: `link ${l.state}`, title: `${l.id}: ${linkSummary(l)}`,
+                                                                text: mine.length > 1 ? `${l.id} ${l.state}` : l.state}))
+                                       : [h("span", {class: "muted", text: "not emulated here"})]));
+  }
+}
+
+async function setLink(id, changes) {
+  try {
+    const out = await api(`/api/links/${encodeURIComponent(id)}`, {method: "POST", body: JSON.stringify(changes)});
+    state.links = state.links.map((l) => (l.id === out.id ? out : l));
+    renderLinks();
+    toast(`${id === "link" ? "link" : `link ${id}`}: ${out.state}`);
+  } catch (e) {
+    toast(`link ${id}: ${e.message}`, "err");
+    loadLinks();
+  }
+}
+
+function linkCard(l) {
+  const s = l.settings || {loss_pct: 0, delay_ms: 0};
+  const loss = h("input", {type: "number", min: "0", max: "100", step: "any", value: String(s.loss_pct),
+                           class: "link-loss", "aria-label": `${l.id} loss in percent`});
+  const delay = h("input", {type: "number", min: "0", max: "60000", step: "any", value: String(s.delay_ms),
+                            class: "link-delay", "aria-label": `${l.id} one-way delay in ms`});
+  const button = (text, cls, changes) => {
+    const b = h("button", {class: cls, type: "button", text});
+    b.addEventListener("click", () => setLink(l.id, typeof changes === "function" ? changes() : changes));
+    return b;
+  };
+  return h("div", {class: "robot link-card", "data-link": l.id},
+    h("div", {class: "robot-head"}, dot(l.state === "up" || l.state === "impaired", ""), h("strong", {text: l.id}),
+      h("span", {class: `link link-state ${l.state}`, text: l.state})),
+    h("p", {class: "muted link-summary", text: `${l.robot === null ? "every robot" : l.robot} · ${linkSummary(l)}`}),
+    ...(l.error ? [h("p", {class: "link-error", text: l.error})] : []),
+    h("div", {class: "link-buttons"},
+      button("Down", "danger link-down", {up: false}), button("Up", "primary link-up", {up: true})),
+    h("div", {class: "link-inputs"},
+      h("label", {}, "loss %", loss), h("label", {}, "delay ms", delay),
+      button("Apply", "link-apply", () => ({loss_pct: Number(loss.value), delay_ms: Number(delay.value)}))));
+}
+
+function renderLinks() {
+  const typing = document.activeElement && document.activeElement.tagName === "INPUT" &&
+                 el.links.contains(document.activeElement);
+  if (!typing) {  // never replace an input the operator is typing in
+    el.links.replaceChildren(...(state.links.length ? state.links.map(linkCard)
+      : [h("p", {class: "muted", text: "No link control configured (ui.link_controls)."})]));
+  }
+  renderRobotLinks();
+}
+
+async function loadLinks() {
+  try {
+    state.links = await api("/api/links");
+  } catch (e) {
+    state.links = [];
+  }
+  renderLinks();
+}
+
+// ---------------------------------------------------------------------------------------------
 // Live updates
 // ---------------------------------------------------------------------------------------------
 function setLive(on, text) {
@@ -459,4 +543,6 @@ function connect() {
 
 leaveDrawing(false);
 loadClasses().catch(() => {});
+loadLinks();
+setInterval(loadLinks, LINK_POLL_MS);
 connect();
