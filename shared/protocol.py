@@ -474,7 +474,8 @@ class TrainerStatus(Message):
     TYPE: ClassVar[str] = "trainer_status"
     SPEC: ClassVar[dict[str, str]] = {"stamp": "float", "state": "str", "iteration": "int", "loss": "float",
                                       "head_version": "int", "model_id": "str", "classes": "counters",
-                                      "pool_images": "int", "it_per_s": "float", "annotations": "int"}
+                                      "pool_images": "int", "it_per_s": "float", "annotations": "int",
+                                      "bad_messages": "int"}
     stamp: float
     state: str                      # idle | imprinting | training
     iteration: int = 0
@@ -485,6 +486,7 @@ class TrainerStatus(Message):
     pool_images: int = 0
     it_per_s: float = 0.0
     annotations: int = 0
+    bad_messages: int = 0           # annotations rejected (undecodable, or their image unreadable)
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Frame, Scene, SceneAck, Feedback, FeedbackAck, Status,

@@ -191,12 +191,19 @@ def test_stored_feedback_is_sent_again_when_the_robot_appears(base):
     assert base.feedback.wait(5)
     base.feedback.drain()
     redelivery = Redelivery(base.ui_session, KEYS, base.store, base.publisher, feedback_limit=10)
+    bad_tokens = [base.robot.liveliness().declare_token(k) for k in ("airint/alive/not-a-service-key",
+                                                                       "airint/alive/a/b/c")]
     try:
+        assert wait_until(lambda: redelivery.bad.counts.get("liveliness") == 2, 5)   # counted, nothing sent
+        assert base.feedback.drain() == []
         token = base.robot.liveliness().declare_token(KEYS.alive(ROBOT, "filter"))   # the robot comes back
         assert base.feedback.wait(5)
         assert [decode(Feedback, p).id for _, p in base.feedback.drain()] == [v["id"]]
+        assert redelivery._thread.is_alive()
         token.undeclare()
     finally:
+        for t in bad_tokens:
+            t.undeclare()
         redelivery.close()
 
 

@@ -178,3 +178,34 @@ def test_tls_link_and_a_robot_without_the_right_certificate_cannot_join(tmp_path
         assert not wait_until(plain.linked, 4)
     finally:
         plain.close()
+
+
+def test_base_router_ping_answers_odd_queries_and_survives_them():
+    """The base router process's ping queryable: odd payloads, parameters and wildcard selectors."""
+    from tests.procs import Service, free_port
+
+    listen = f"tcp/127.0.0.1:{free_port()}"
+    router = Service("base-router", ["link", "router", "--side", "base", "--listen", listen,
+                                     "--link", f"127.0.0.1:{free_port()}"])
+    ping = "airint/base/router/ping"
+    session = None
+    try:
+        assert router.wait_for_output("base router", 30), router.output
+        session = open_session(load_config(env={})["zenoh"], connect=[listen])
+        odd = [(ping, b""), (ping, b"\xc1"), (ping, b"\x92" + b"\xff" * (9 * 1024 * 1024)),
+               (ping + "?;;&&=x=;", None), (ping + "?_time=[garbage]", b"\x00"), ("airint/base/**", None),
+               ("airint/*/router/ping", b"ping")]
+
+        def answers(sel, payload) -> list[bytes]:
+            return [r.ok.payload.to_bytes() for r in session.get(sel, payload=payload, timeout=5) if r.ok is not None]
+
+        assert wait_until(lambda: answers(ping, None) == [b"pong"], 10), router.output
+        for sel, payload in odd:
+            assert answers(sel, payload) == [b"pong"], (sel, router.output)
+        assert router.alive()
+        assert answers(ping, None) == [b"pong"]
+    finally:
+        if session is not None:
+            session.close()
+        router.stop()
+    assert router.proc.returncode == 0, router.output

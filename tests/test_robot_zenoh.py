@@ -1,6 +1,7 @@
 """Robot side over real Zenoh: router, camera and filter processes, and a test base on loopback."""
 from __future__ import annotations
 
+import dataclasses
 import signal
 import time
 
@@ -11,7 +12,7 @@ import pytest
 
 from shared.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
-from shared.protocol import Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, Status, decode
+from shared.protocol import Detections, Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, Status, decode
 from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -139,14 +140,38 @@ def test_malformed_payloads_on_every_key_are_survived(router, frames_dir, tmp_pa
         for bad in (Feedback(ROBOT, 0, "uninteresting", "x", 1, 0, "e").encode()[:-3],
                     FeedbackAck(ROBOT, 1, "e").encode(), msgpack.packb({**good, "fseq": 0})):
             put(base.session, KEYS.feedback(ROBOT), bad, "control")
-        # frames are latest-wins, so only some garbage frames reach the decoder; every control one does
-        assert base.wait(lambda: base.filter_counter("bad_messages") >= 2 * len(garbage) + 4, 30), filt.output
+        # scene ack: truncated, the wrong type; both control keys: unknown schema version, oversized
+        oversized = b"\x92" + b"\xff" * (9 * 1024 * 1024)
+        for bad in (SceneAck(ROBOT, 1).encode()[:-2], FeedbackAck(ROBOT, 1, "e").encode()):
+            put(base.session, KEYS.scene_ack(ROBOT), bad, "control")
+        for key, wire in ((KEYS.scene_ack(ROBOT), SceneAck(ROBOT, 1).to_wire()), (KEYS.feedback(ROBOT), good)):
+            for bad in (msgpack.packb({**wire, "v": 99}), oversized):
+                put(base.session, key, bad, "control")
+        # the onboard detector's detections: garbage, truncated, the wrong type, version 99, oversized
+        det = Detections(ROBOT, 0, time.time(), [{"box": [1.0, 1.0, 50.0, 50.0], "label": "stingray", "score": 0.9}],
+                         1, "m", 320, 240, 0.0, ["stingray"])
+        bad_dets = [*garbage, det.encode()[:-5], Status(ROBOT, "detector", 1.0, 0.0, {}).encode(),
+                    msgpack.packb({**det.to_wire(), "v": 99}), oversized]
+        for bad in bad_dets:
+            put(base.session, KEYS.detections(ROBOT), bad, "status")
+        # frames are latest-wins, so only some garbage frames reach the decoder; every other one does
+        control_bad = 2 * len(garbage) + 4 + 6
+        assert base.wait(lambda: base.filter_counter("bad_messages") >= control_bad + len(bad_dets), 30), filt.output
+        assert base.wait(lambda: (base.filter_counter("bad_detections"), base.filter_counter("bad_scene_ack"),
+                                  base.filter_counter("bad_feedback")) == (len(bad_dets), len(garbage) + 4,
+                                                                           len(garbage) + 5), 10), base.latest_status
         assert base.filter_counter("feedback_fseq") == 0
         assert filt.alive()
+        # good detections afterwards are fused: the camera's frames are selected by memory and detector
+        for seq in range(12):
+            put(base.session, KEYS.detections(ROBOT), dataclasses.replace(det, seq=seq).encode(), "status")
+        time.sleep(0.5)
         cam = Service("camera", camera_args(router, frames_dir))
         assert cam.proc.wait(30) == 0
         assert base.wait(lambda: base.filter_counter("frames_scored") >= 8, 30), filt.output
-        assert "rejected frame" in filt.output and "rejected feedback" in filt.output
+        assert base.wait(lambda: any(s.source == "memory+detector" for s in base.received), 30), filt.output
+        for kind in ("frame", "feedback", "scene_ack", "detections"):
+            assert f"rejected {kind}" in filt.output
     finally:
         filt.stop()
         base.close()

@@ -8,10 +8,12 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import dataclasses
 import threading
 import time
 
 import cv2
+import msgpack
 import numpy as np
 import pytest
 import torch
@@ -19,12 +21,14 @@ import torch
 from shared.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
 from shared.detdata import load_split
-from shared.detector import load_checkpoint
+from shared.detector import last_layer, load_checkpoint, model_id
+from shared.headsync import head_message
 from shared.paths import REPO_ROOT, aquarium_dir
-from shared.protocol import Annotation, Detections, Frame, HeadUpdate, Keys, TrainerStatus, decode
+from shared.protocol import (Annotation, Detections, Frame, HeadUpdate, Keys, SceneAck, Status, TrainerStatus,
+                             decode)
 from services.base.trainer import TrainerCore, run as run_trainer
 from services.robot.detector import OnboardDetector, run as run_detector
-from tests.procs import free_port
+from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 CKPT = os.environ.get("AIRINT_TEST_CHECKPOINT") or REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
@@ -147,3 +151,148 @@ def test_annotation_to_robot_detection_with_restarts(router, images, tmp_path):
         for s in subs:
             s.undeclare()
         probe.close()
+
+
+# -- bad input: real service processes, every subscribed key, every kind of bad payload --------
+STATUS_FAST = {"AIRINT__RUNTIME__STATUS_PERIOD_S": "0.2", "AIRINT__TRAINER__STATUS_PERIOD_S": "0.2"}
+OVERSIZED = b"\x92" + b"\xff" * (9 * 1024 * 1024)     # > MAX_PAYLOAD_BYTES, refused before unpacking
+
+
+def bad_payloads(good: bytes) -> dict[str, bytes]:
+    """The bad-input kinds of issue 5, for a key whose valid message is ``good``."""
+    return {"empty": b"", "garbage": b"\xc1", "truncated": good[:-7], "wrong_type": SceneAck(ROBOT, 1).encode(),
+            "version_99": msgpack.packb({**msgpack.unpackb(good), "v": 99}, use_bin_type=True),
+            "oversized": OVERSIZED}
+
+
+class StatusProbe:
+    """The latest counters a service publishes: its ``status`` (``service`` given) or the trainer status."""
+
+    def __init__(self, session, key: str, service: str | None = None):
+        self.service, self.box, self.latest = service, Mailbox(), {}
+        self.sub = subscribe(session, key, self.box)
+
+    def get(self, name: str) -> float:
+        for _, p in self.box.drain():
+            if self.service is None:
+                self.latest = decode(TrainerStatus, p).to_wire()
+            elif (st := decode(Status, p)).service == self.service:
+                self.latest = st.counters
+        return self.latest.get(name, -1)
+
+
+def test_detector_survives_bad_heads_replies_statuses_and_frames(router, images):
+    """Robot detector process: airint/model/head samples and query replies, trainer status, frames."""
+    model = load_checkpoint(CKPT)
+    mid = model_id(model)
+    good_head = head_message(last_layer(model), 1, mid)
+    heads = {**bad_payloads(good_head.encode()),
+             "bad_checksum": dataclasses.replace(good_head, checksum="0" * 64).encode(),
+             "other_model": head_message(last_layer(model), 1, "another-model").encode()}
+    n_decode_errors = len(heads) - 2                      # checksum and model id are checked when applying
+    probe = open_session(load_config(env={})["zenoh"], connect=[router])
+    replies = list(heads.values())                        # the fake trainer answers each head query with one
+
+    def on_query(q):
+        if replies:
+            q.reply(KEYS.head(), replies.pop(0))
+
+    queryable = probe.declare_queryable(KEYS.head(), on_query)
+    status = StatusProbe(probe, KEYS.status(ROBOT), "detector")
+    dets = Mailbox()
+    det_sub = subscribe(probe, KEYS.detections(ROBOT), dets)
+    det = Service("detector", ["robot", "detector", "--robot-id", ROBOT, "--connect", router],
+                  {**STATUS_FAST, "AIRINT__DETECTOR__HEAD_REQUERY_S": "60"})
+
+    counter = status.get
+    try:
+        assert det.wait_for_output("frames of", 60), det.output
+        # query replies: the start query takes the first; each newer announced head_version one more
+        for version in range(1, len(heads) + 1):
+            assert wait_until(lambda: counter("heads_rejected") >= version, 10), (version, det.output)
+            put(probe, KEYS.trainer_status(), TrainerStatus(time.time(), "idle", head_version=version + 1).encode(),
+                "status")
+        assert not replies and counter("head_version") == 0
+        # the same heads published on the key
+        for payload in heads.values():
+            put(probe, KEYS.head(), payload, "weights")
+        assert wait_until(lambda: counter("heads_rejected") == 2 * len(heads), 15), det.output
+        assert wait_until(lambda: counter("bad_messages") == 2 * n_decode_errors, 5), det.output
+        # trainer status and frames are latest-wins slots: one at a time, each counted before the next
+        expected = 2 * n_decode_errors
+        bad_frame = Frame(ROBOT, 1, time.time(), b"\xff\xd8notajpeg", 10, 10).encode()
+        for key, good in ((KEYS.trainer_status(), TrainerStatus(time.time(), "idle", head_version=1).encode()),
+                          (KEYS.frame(ROBOT), frame(images[1][0], 0).encode())):
+            extra = {"not_a_jpeg": bad_frame} if key == KEYS.frame(ROBOT) else {}
+            for kind, payload in {**bad_payloads(good), **extra}.items():
+                put(probe, key, payload, "status")
+                expected += 1
+                assert wait_until(lambda: counter("bad_messages") == expected, 10), (key, kind, det.output)
+        assert det.alive()
+        assert (counter("bad_head"), counter("bad_trainer_status"), counter("bad_frame")) == (2 * n_decode_errors, 6, 7)
+        for kind in ("head", "trainer_status", "frame"):
+            assert f"rejected {kind}" in det.output
+        assert "checksum mismatch" in det.output and "another-model" in det.output
+        # and good input still works: a real head is applied, a real frame detected
+        put(probe, KEYS.head(), good_head.encode(), "weights")
+        assert wait_until(lambda: counter("head_version") == 1 and counter("heads_applied") == 1, 10), det.output
+        dets.drain()
+        put(probe, KEYS.frame(ROBOT), frame(images[1][0], 5).encode(), "frame")
+        assert dets.wait(20), det.output
+        assert [decode(Detections, p).seq for _, p in dets.drain()] == [5]
+        assert counter("bad_messages") == expected and det.alive()
+    finally:
+        det.stop()
+        queryable.undeclare()
+        det_sub.undeclare()
+        status.sub.undeclare()
+        probe.close()
+    assert det.proc.returncode == 0, det.output
+
+
+def test_trainer_survives_bad_annotations_and_odd_head_queries(router, images, tmp_path):
+    """Base trainer process: airint/base/annotation, and its airint/model/head queryable."""
+    shots, _ = images
+    good = annotation(shots[0], 0)
+    bad = {**bad_payloads(good.encode()),
+           "missing_image": dataclasses.replace(good, id="ann-missing", image="no/such/image.jpg").encode(),
+           "box_outside": msgpack.packb({**good.to_wire(), "id": "ann-out", "width": 10, "height": 10})}
+    probe = open_session(load_config(env={})["zenoh"], connect=[router])
+    status = StatusProbe(probe, KEYS.trainer_status())
+    heads = Mailbox()
+    head_sub = subscribe(probe, KEYS.head(), heads)
+    trainer = Service("trainer", ["base", "trainer", "--connect", router, "--state-dir", str(tmp_path),
+                                  "--image-root", str(aquarium_dir())],
+                      {**STATUS_FAST, "AIRINT__TRAINER__BASE_SHOTS": "0"})
+    odd_queries = [(KEYS.head(), b"\xc1"), (KEYS.head(), OVERSIZED), (KEYS.head() + "?;;&&=x=;", b""),
+                   (KEYS.head() + "?version=notanumber", SceneAck(ROBOT, 1).encode()), ("airint/**", None),
+                   ("airint/model/*", b"")]
+
+    def ask_all() -> list[list[bytes]]:
+        return [[r.ok.payload.to_bytes() for r in probe.get(sel, payload=payload, timeout=5) if r.ok is not None]
+                for sel, payload in odd_queries]
+
+    try:
+        assert trainer.wait_for_output("listening on", 60), trainer.output
+        assert ask_all() == [[]] * len(odd_queries)           # no head yet: no answer, and no harm done
+        for payload in bad.values():
+            put(probe, KEYS.annotation(), payload, "control")
+        assert wait_until(lambda: status.get("bad_messages") == len(bad), 15), trainer.output
+        assert status.get("annotations") == 0 and status.get("head_version") == 0 and trainer.alive()
+        assert "rejected annotation #" in trainer.output and "rejected annotation_image" in trainer.output
+        # a real annotation afterwards is accepted: imprinted, a head published
+        put(probe, KEYS.annotation(), good.encode(), "control")
+        assert heads.wait(20), trainer.output
+        assert decode(HeadUpdate, heads.drain()[0][1]).version == 1
+        assert wait_until(lambda: status.get("annotations") == 1, 10), trainer.output
+        # every odd query now gets exactly one valid head
+        answers = ask_all()
+        assert [len(a) for a in answers] == [1] * len(odd_queries), trainer.output
+        assert all(decode(HeadUpdate, a[0]).version >= 1 for a in answers)
+        assert status.get("bad_messages") == len(bad) and trainer.alive()
+    finally:
+        trainer.stop()
+        head_sub.undeclare()
+        status.sub.undeclare()
+        probe.close()
+    assert trainer.proc.returncode == 0, trainer.output

@@ -177,6 +177,7 @@ class Redelivery:
     def __init__(self, session: zenoh.Session, keys: Keys, store: Store, publisher: Publisher, feedback_limit: int):
         self.keys, self.store, self.publisher, self.limit = keys, store, publisher, feedback_limit
         self.appeared = Mailbox(1000)
+        self.bad = Rejections(log)
         self._stop = threading.Event()
         self.sent = 0
         self._sub = session.liveliness().declare_subscriber(keys.alive_all(), self._on_token, history=True)
@@ -194,6 +195,7 @@ class Redelivery:
             for key, _ in self.appeared.drain():
                 where = self.keys.parse_alive(key)
                 if where is None:
+                    self.bad.reject("liveliness", key, ProtocolError("not an alive/{robot}/{service} key"))
                     continue
                 try:
                     self.sent += redeliver(self.store, self.publisher, *where, self.limit)

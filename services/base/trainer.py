@@ -25,7 +25,7 @@ from shared.fewshot import FineTuner, WeightedMixtureSampler, cache_image, impri
 from shared.headsync import head_message
 from shared.paths import REPO_ROOT, aquarium_dir
 from shared.protocol import Annotation, Keys, ProtocolError, TrainerStatus, decode
-from services.runtime import start_service, stop_event
+from services.runtime import Rejections, start_service, stop_event
 
 log = logging.getLogger("trainer")
 DEFAULT_CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
@@ -50,7 +50,8 @@ class TrainerCore:
         self.version = 0
         self.iters_since_change = 0
         self.changed_since_publish = False
-        self.rejected = self.annotations = 0
+        self.annotations = 0
+        self.bad = Rejections(log)
         self.state = "idle"
         if self.state_dir:
             (self.state_dir / "annotations").mkdir(parents=True, exist_ok=True)
@@ -59,6 +60,10 @@ class TrainerCore:
                 saved = json.loads(meta.read_text())
                 if saved.get("model_id") == self.model_id:
                     self.version = int(saved.get("version", 0))
+
+    @property
+    def rejected(self) -> int:
+        return self.bad.total
 
     # -- pool ----------------------------------------------------------------------------------
     def add_base_images(self, images, shots: int, seed: int = 0) -> int:
@@ -88,8 +93,7 @@ class TrainerCore:
         try:
             ann = decode(Annotation, payload)
         except ProtocolError as e:
-            self.rejected += 1
-            log.warning("annotation on %s rejected: %s", key, e)
+            self.bad.reject("annotation", key, e)
             return None
         if ann.id in self.applied:
             return None
@@ -98,8 +102,7 @@ class TrainerCore:
         try:
             img = read_bgr(path)
         except (ValueError, OSError) as e:
-            self.rejected += 1
-            log.warning("annotation %s: image %s not readable (%s); ignored", ann.id, path, e)
+            self.bad.reject("annotation_image", key, ValueError(f"annotation {ann.id}: image {path} not readable: {e}"))
             return None
         if (img.shape[1], img.shape[0]) != (ann.width, ann.height):
             log.warning("annotation %s: image is %dx%d, annotation says %dx%d; boxes scaled", ann.id,
@@ -169,7 +172,8 @@ class TrainerCore:
         return TrainerStatus(stamp=time.time(), state=self.state, iteration=self.ft.iteration,
                              loss=float(loss) if loss == loss else 0.0, head_version=self.version,
                              model_id=self.model_id, classes={k: float(v) for k, v in self.shots.items()},
-                             pool_images=len(self.ft.pool), it_per_s=float(it_per_s), annotations=self.annotations)
+                             pool_images=len(self.ft.pool), it_per_s=float(it_per_s), annotations=self.annotations,
+                             bad_messages=self.bad.total)
 
 
 def _section(cfg, name: str) -> dict:

@@ -48,8 +48,13 @@ class OnboardDetector:
     def on_head(self, key: str, payload: bytes) -> bool:
         try:
             msg = decode(HeadUpdate, payload)
+        except ProtocolError as e:  # not a head at all: bad input, counted in bad_messages
+            self.heads_rejected += 1
+            self.bad.reject("head", key, e)
+            return False
+        try:
             apply_head(self.model, msg, self.model_id, self.head_version)
-        except (ProtocolError, HeadRejected) as e:
+        except HeadRejected as e:  # a head, but not for us (another model, stale, bad checksum)
             self.heads_rejected += 1
             if str(e) != self.last_reject:  # the same stale head arrives on every query: log once
                 log.info("head on %s not applied: %s", key, e)
@@ -81,7 +86,8 @@ class OnboardDetector:
     def counters(self) -> dict:
         return {"frames_detected": self.frames, "head_version": self.head_version,
                 "head_applied_at": self.head_applied_at, "heads_applied": self.heads_applied,
-                "heads_rejected": self.heads_rejected, "bad_messages": self.bad.total, "model_id": self.model_id}
+                "heads_rejected": self.heads_rejected, "bad_messages": self.bad.total, "model_id": self.model_id,
+                **{f"bad_{k}": v for k, v in self.bad.counts.items()}}
 
 
 class HeadFollower:

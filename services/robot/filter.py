@@ -175,7 +175,8 @@ class RobotFilter:
     def counters(self) -> dict:
         c = {"frames_scored": self.frames_scored, "outbox_count": len(self.outbox),
              "outbox_bytes": self.outbox.nbytes, "memory_size": self.scorer.memory.n,
-             "last_score": self.last_score, "bad_messages": self.bad.total, **self.feedback.counters()}
+             "last_score": self.last_score, "bad_messages": self.bad.total,
+             **{f"bad_{k}": v for k, v in self.bad.counts.items()}, **self.feedback.counters()}
         threshold = getattr(self.select, "threshold", None)
         if threshold is not None and np.isfinite(threshold):
             c["threshold"] = threshold
