@@ -10,7 +10,7 @@ The two namespaces have no other path between them, so every IP packet between t
 the base side crosses the forwarder, which decides per packet (``Impairment.packet``): dropped when
 the link is down or by the loss rate (the kernel's TCP then retransmits, for real), else held for
 delay ± jitter, paced by a token bucket and a bounded queue (tail drop beyond 150 ms of traffic at
-the set rate, at least 16 kB, as a radio modem's buffer does). ``reset`` kills the sockets of both namespaces' link (``ss -K``).
+the set rate, at least 16 kB, as a radio modem's buffer does). ``reset`` kills the link's TCP sockets in both namespaces (``ss -K -t``, checked after).
 This kernel has no netem, so this is how the chaos tests get real packet loss.
 
 :class:`NetnsPair` creates and always removes the namespaces; :class:`TunForwarder` opens one TUN
@@ -117,6 +117,7 @@ class TunForwarder:
         self._cond = threading.Condition()
         self._seq = 0
         self._stop = threading.Event()
+        self.last_reset: dict | None = None     # {"killed": {"robot": n, "base": n}, "left": {...}}
         control.on_change.append(self._changed)
         control.on_reset.append(self.reset)
         control.status_extra = self.status
@@ -135,15 +136,44 @@ class TunForwarder:
 
     def status(self) -> dict:
         return {"kind": "tun", "queue_limit_bytes": self.queue_limit(), "robot_ns": self.robot_ns, "base_ns": self.base_ns, "queued_bytes": dict(self.queued),
-                "tail_dropped": self.tail_dropped}
+                "tail_dropped": self.tail_dropped, "last_reset": self.last_reset}
 
     def reset(self) -> None:
-        """Kill the TCP sockets that use the link in both namespaces (they see a reset)."""
-        for ns, peer in ((self.robot_ns, BASE_IP), (self.base_ns, ROBOT_IP)):
-            r = subprocess.run(["ip", "netns", "exec", ns, "ss", "-K", "dst", peer], capture_output=True,
-                               text=True, timeout=10)
-            if r.returncode != 0:
-                log.warning("reset in %s: ss -K failed: %s", ns, r.stderr.strip())
+        """Kill the TCP sockets that use the link in both namespaces (they see a reset).
+
+        ``ss -K -t dst PEER`` in each namespace, so each side is cut locally even while the link is
+        down (no RST could cross it). TCP only: without ``-t`` ss also dumps DCCP, which kernels
+        since 6.16 lack ("RTNETLINK answers: Invalid argument"). v4-mapped sockets of dual-stack
+        listeners match too. ``ss -K`` silently skips a socket it cannot destroy (kernel without
+        CONFIG_INET_DIAG_DESTROY), so each namespace is listed again after the kill, killed once
+        more if something survived, and what still survives is logged as an error.
+        """
+        killed, left = {}, {}
+        for side, ns, peer in (("robot", self.robot_ns, BASE_IP), ("base", self.base_ns, ROBOT_IP)):
+            got = self._ss(ns, peer, kill=True)
+            remaining = self._ss(ns, peer, kill=False)
+            if remaining:                       # raced in during the dump, or could not be destroyed
+                got += self._ss(ns, peer, kill=True)
+                remaining = self._ss(ns, peer, kill=False)
+            killed[side], left[side] = len(got), len(remaining)
+            if remaining:
+                log.error("reset in %s: %d TCP socket(s) to %s survived ss -K (kernel without "
+                          "CONFIG_INET_DIAG_DESTROY?): %s", ns, len(remaining), peer, "; ".join(remaining))
+        self.last_reset = {"killed": killed, "left": left}
+        log.info("reset: killed %d TCP socket(s) in the robot namespace, %d in the base namespace%s",
+                 killed["robot"], killed["base"], "" if not any(left.values()) else f", {left} left")
+
+    def _ss(self, ns: str, peer: str, kill: bool) -> list[str]:
+        """The TCP sockets in ``ns`` connected to ``peer`` (``ss`` lines); ``kill``: destroyed ones."""
+        cmd = ["ip", "netns", "exec", ns, "ss", "-H", "-t", "-n", *(["-K"] if kill else []), "dst", peer]
+        try:
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError) as e:
+            log.error("reset in %s: %s failed: %s", ns, " ".join(cmd[4:]), e)
+            return []
+        if r.returncode != 0 or r.stderr.strip():
+            log.warning("reset in %s: %s: exit %d: %s", ns, " ".join(cmd[4:]), r.returncode, r.stderr.strip())
+        return [" ".join(line.split()) for line in r.stdout.splitlines() if line.strip()]
 
     def _read(self) -> None:
         fd_dir = {fd: d for d, fd in self.fds.items()}
