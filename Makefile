@@ -18,4 +18,4 @@ clean:
 
 # Retrain the committed base detector (models/base/aquarium-mnv2.pt + MODEL_CARD.md); ~30 min on 2 CPU threads.
 base-model: setup
-	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --iters 1800 --batch 4 --lr 0.01 --threads 2
+	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --iters 2400 --batch 4 --optimizer adamw --lr 0.001 --reduce pca --threads 2

@@ -19,7 +19,12 @@ def add_train_base_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-splits", default="valid,test", help="splits to evaluate base AP on, comma-separated")
     p.add_argument("--iters", type=int, default=3000, help="training iterations")
     p.add_argument("--batch", type=int, default=8, help="images per minibatch")
-    p.add_argument("--lr", type=float, default=0.02, help="SGD learning rate (peak)")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate")
+    p.add_argument("--optimizer", choices=("adamw", "sgd"), default="adamw", help="adamw, or sgd with momentum 0.9")
+    p.add_argument("--reduce", choices=("pca", "learned"), default="pca",
+                   help="the 1x1 reduction: a fixed whitened PCA of the ImageNet features, or learned")
+    p.add_argument("--joint", action="store_true",
+                   help="--reduce learned: also backpropagate the box head's loss into it (about 2.7x slower on CPU)")
     p.add_argument("--input-size", type=int, default=320, help="square input size in pixels")
     p.add_argument("--novel-capacity", type=int, default=10, help="unused slots of the last layer for novel classes (it grows beyond)")
     p.add_argument("--max-images", type=int, default=0, help="0 = all (smoke runs: a few)")

@@ -23,7 +23,8 @@ import torch
 
 from shared.detdata import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
                             predict_from_cache, transformed_input)
-from shared.detector import DetectorConfig, build_detector, last_layer, model_id, read_bgr, save_checkpoint
+from shared.detector import (DetectorConfig, build_detector, last_layer, model_id, read_bgr, save_checkpoint,
+                             set_pca_reduction)
 from services.detector_args import add_train_base_arguments as add_arguments  # noqa: F401 (main)
 from shared.paths import aquarium_dir
 
@@ -73,10 +74,22 @@ def train(args) -> dict:
     t0 = time.monotonic()
     cache = build_feature_cache(model, train_imgs, log_file=log_file)
     t_cache = time.monotonic() - t0
+    pca_kept = None
+    if args.reduce == "pca":
+        pca_kept = set_pca_reduction(model.backbone.reduce, [c[0] for c in cache])
+        for p in model.backbone.reduce.parameters():
+            p.requires_grad_(False)
+        log.info("1x1 reduction = whitened PCA of the ImageNet features (%.0f %% of their variance)", 100 * pca_kept)
     slot = {n: i for i, n in enumerate(last_layer(model).slot_names) if n}
 
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=1e-4)
+    # AdamW: the heads start from scratch on frozen features, and on this short CPU schedule SGD
+    # (lr 0.01, momentum 0.9) left the RPN near its anchors (proposal recall@0.5 on training
+    # photos 11 % vs 59 % with AdamW after the same 600 iterations; docs/detector.md).
+    if args.optimizer == "sgd":
+        opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=1e-4)
+    else:
+        opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
     warm = min(200, args.iters // 10)
     steps = (int(args.iters * 0.7), int(args.iters * 0.9))
 
@@ -105,7 +118,11 @@ def train(args) -> dict:
         fm = {"0": model.backbone.reduce(cubes)}
         il = dummy_image_list(len(idx), S)
         proposals, rpn_losses = model.rpn(il, fm, targets)
-        _, det_losses = model.roi_heads(fm, proposals, il.image_sizes, targets)
+        # A learned reduction: the box head reads a detached map unless --joint, since RoIAlign's
+        # backward is single-threaded on the CPU (56 % of an iteration). With --reduce pca nothing
+        # below RoIAlign trains, so there is no such backward either way.
+        box_fm = fm if args.joint else {"0": fm["0"].detach()}
+        _, det_losses = model.roi_heads(box_fm, proposals, il.image_sizes, targets)
         losses = {**rpn_losses, **det_losses}
         loss = sum(losses.values())
         if not math.isfinite(loss.item()):
@@ -122,7 +139,9 @@ def train(args) -> dict:
 
     result = {"base_classes": base, "dataset": str(dataset), "train_images": len(train_imgs),
               "train_boxes": int(sum(len(i.labels) for i in train_imgs)), "iters": args.iters, "batch": args.batch,
-              "lr": args.lr, "input_size": S, "seed": args.seed, "threads": args.threads,
+              "lr": args.lr, "optimizer": args.optimizer,
+              "joint": bool(args.joint), "reduce": args.reduce,
+              "pca_variance_kept": None if pca_kept is None else round(pca_kept, 3), "input_size": S, "seed": args.seed, "threads": args.threads,
               "cache_seconds": round(t_cache, 1), "train_seconds": round(t_train, 1), "final_loss": ema}
     if not args.no_eval:
         eval_imgs, _ = load_split(dataset, args.eval_splits.split(","), keep=base)
@@ -146,11 +165,22 @@ def train(args) -> dict:
 
 def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
     ap = r.get("base_ap", {})
+    opt_text = "AdamW (adamw)" if r["optimizer"] == "adamw" else "SGD (sgd) momentum 0.9"
+    if r["reduce"] == "pca":
+        grad_text = (f"the 1x1 reduction is a fixed whitened PCA of the ImageNet features of the training photos "
+                     f"({100 * r['pca_variance_kept']:.0f} % of their variance; 128 components and their negatives)")
+    elif r["joint"]:
+        grad_text = "the box head's loss also trains the 1x1 reduction"
+    else:
+        grad_text = "the 1x1 reduction learns from the RPN's loss only (the box head reads it detached)"
+    cfg = DetectorConfig()
+    skip_text = (f" with block {cfg.skip_block - 1}'s output (96 ch) joined to the last map (1280 ch)"
+                 if cfg.skip_block else "")
     rows = "\n".join(f"| {c} | {v['AP']:.1f} | {v['AP50']:.1f} |" for c, v in ap.get("per_class", {}).items())
     text = f"""# Base detector: `{ckpt.name}`
 
 Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
-(frozen, not in this file: fetched at setup by `make setup`), a 1x1 conv 1280->256, an RPN
+(frozen, not in this file: fetched at setup by `make setup`){skip_text}, a 1x1 conv to 256, an RPN
 (anchors {list(DetectorConfig().anchor_sizes)} x ratios {list(DetectorConfig().aspect_ratios)} on the stride-{DetectorConfig().backbone_stride} map; the last MobileNetV2 stage dilated),
 a two-layer box head (512-d) and TFA's cosine last layer (scale 20) with slots for background,
 the base classes and {args.novel_capacity} novel slots. Input {r['input_size']}x{r['input_size']} (square resize).
@@ -160,8 +190,8 @@ Stored in fp16; loaded as fp32 by `shared.detector.load_checkpoint`.
   split `{args.train_splits}`: {r['train_images']} images, {r['train_boxes']} boxes of the base classes.
   Boxes of every other class (puffin, starfish, stingray) were removed; their images stay as background.
 - **Base classes** (slot order): {', '.join(r['base_classes'])}
-- **Schedule**: {r['iters']} iterations, batch {r['batch']} images, SGD momentum 0.9, weight decay 1e-4,
-  lr {r['lr']} (linear warm-up, x0.1 at 70 % and 90 %), horizontal-flip augmentation; ImageNet
+- **Schedule**: {r['iters']} iterations, batch {r['batch']} images, {opt_text}, weight decay 1e-4,
+  lr {r['lr']} (linear warm-up, x0.1 at 70 % and 90 %), horizontal-flip augmentation; {grad_text}; ImageNet
   features frozen and cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s).
   Seed {r['seed']}.
 - **Base AP** (pycocotools, COCO AP 0.5:0.95 / AP50, on `{r.get('eval_splits', '-')}`, {r.get('eval_images', 0)} images):
@@ -174,7 +204,7 @@ Stored in fp16; loaded as fp32 by `shared.detector.load_checkpoint`.
 - **Model id** (hash of everything frozen): `{r['model_id']}`
 - **File**: {r['bytes']} bytes, sha256 `{r['sha256']}`
 
-Reproduce: `make base-model` (= `airint train-base --iters {r['iters']} --batch {r['batch']} --lr {r['lr']} --threads {r['threads']}`).
+Reproduce: `make base-model` (= `airint train-base --iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']} --reduce {r['reduce']}{' --joint' if r['joint'] else ''} --threads {r['threads']}`).
 """
     card.parent.mkdir(parents=True, exist_ok=True)
     card.write_text(text)

@@ -3,7 +3,9 @@
 Parts, each a module you can swap (torchvision's ``FasterRCNN(backbone, box_predictor=...)``):
 
 * ``model.backbone.features`` - ImageNet MobileNetV2 ``features`` (frozen always, fetched at setup);
-* ``model.backbone.reduce``   - 1x1 conv 1280 -> 256 + ReLU (trained in base training, then frozen);
+  with block 13's output joined to the last map (:class:`SkipFeatures`, ``skip_block``);
+* ``model.backbone.reduce``   - 1x1 conv 1376 -> 256 + ReLU: a whitened PCA of those features,
+  fixed in base training (:func:`set_pca_reduction`), or learned (``--reduce learned``);
 * ``model.rpn``, ``model.roi_heads.box_head`` - trained in base training, then frozen;
 * ``model.roi_heads.box_predictor`` - :class:`CosineBoxPredictor`, TFA's last layer: scaled cosine
   classifier (scale 20) + class-specific box regression. The only part fine-tuning trains.
@@ -49,6 +51,7 @@ class DetectorConfig:
 
     input_size: int = 320
     backbone_stride: int = 16          # 32 = MobileNetV2 as is; 16 = last stage dilated (20x20 map at 320 px)
+    skip_block: int = 14               # features[:14]'s output (96 ch, stride 16) joins the last map; 0 = off
     reduced_channels: int = 256
     representation_size: int = 512
     roi_output_size: int = 7
@@ -69,6 +72,7 @@ class DetectorConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "DetectorConfig":
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in cls.__dataclass_fields__}
+        kw.setdefault("skip_block", 0)  # checkpoints from before the skip connection
         return cls(**kw)
 
 
@@ -92,17 +96,70 @@ def dilate_last_stage(features: nn.Module, start: int = 14) -> nn.Module:
     return features
 
 
+class SkipFeatures(nn.Sequential):
+    """MobileNetV2 ``features`` whose output also carries block ``tap``'s output (same stride).
+
+    The last stage's 1280 channels are tuned to ImageNet's whole-image classes; block 13's 96
+    mid-level channels localise better. Same children and keys as the plain ``features``, so the
+    ImageNet weights load unchanged. Validation AP50 of the base model rose from 1.4-2.8 to 6.0
+    with them (docs/detector.md).
+    """
+
+    def __init__(self, features: nn.Sequential, tap: int):
+        super().__init__(*features.children())
+        self.tap = int(tap)
+        self.dilated_stride16 = getattr(features, "dilated_stride16", False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, layer in enumerate(self):
+            if i == self.tap:
+                mid = x
+            x = layer(x)
+        return torch.cat([mid, x], 1)
+
+
+def feature_channels(features: nn.Module) -> int:
+    with torch.no_grad():
+        return int(features.eval()(torch.zeros(1, 3, 64, 64)).shape[1])
+
+
 class ReducedBackbone(nn.Module):
-    """ImageNet MobileNetV2 features (1280 ch, stride 32) + 1x1 conv to ``out_channels``."""
+    """ImageNet MobileNetV2 features (1280 ch, + 96 with the skip) + 1x1 conv to ``out_channels``."""
 
     def __init__(self, features: nn.Module, out_channels: int = 256):
         super().__init__()
         self.features = features
-        self.reduce = nn.Sequential(nn.Conv2d(1280, out_channels, 1), nn.ReLU(inplace=True))
+        self.reduce = nn.Sequential(nn.Conv2d(feature_channels(features), out_channels, 1), nn.ReLU(inplace=True))
         self.out_channels = out_channels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.reduce(self.features(x))
+
+
+@torch.no_grad()
+def set_pca_reduction(reduce: nn.Sequential, cubes: Sequence[torch.Tensor], max_vectors: int = 200_000) -> float:
+    """Make the 1x1 reduction a fixed, whitened PCA of the frozen ImageNet features.
+
+    ``cubes``: feature cubes (1280, H, W) of training images. Half the output channels are the top
+    principal components and half their negatives, so the ReLU after the conv keeps all of them
+    (``x = relu(x) - relu(-x)``). Nothing below RoIAlign is then trained, so base training never
+    runs RoIAlign's (single-threaded, slow) backward, and the box head sees what varies most in
+    the features rather than a map shaped by the RPN's objectness alone. Returns the fraction of
+    the features' variance kept.
+    """
+    conv = reduce[0]
+    k = conv.out_channels // 2
+    step = max(1, sum(c[0].numel() for c in cubes) // max_vectors)
+    x = torch.cat([c.float().flatten(1).t() for c in cubes])[::step].double()
+    mean = x.mean(0)
+    cov = (x - mean).t() @ (x - mean) / max(1, len(x) - 1)
+    lam, vec = torch.linalg.eigh(cov)                     # ascending
+    lam, vec = lam.flip(0).clamp_min(1e-8), vec.flip(1)
+    p = vec[:, :k].t() / lam[:k].sqrt()[:, None]           # whitened: unit variance per component
+    w = torch.cat([p, -p])
+    conv.weight.copy_(w[:, :, None, None].to(conv.weight))
+    conv.bias.copy_((-(w @ mean)).to(conv.bias))
+    return float(lam[:k].sum() / lam.sum())
 
 
 class CosineBoxPredictor(nn.Module):
@@ -212,10 +269,20 @@ def build_detector(class_names: Sequence[str], novel_capacity: int = 10, config:
         features = mobilenet_v2(weights=None).features
     else:
         features = load_imagenet_features(backbone_weights)
+    if isinstance(features, SkipFeatures):  # another model's features: re-tap below
+        plain = nn.Sequential(*features.children())
+        plain.dilated_stride16 = features.dilated_stride16
+        features = plain
     if cfg.backbone_stride == 16:
         features = dilate_last_stage(features)
     elif cfg.backbone_stride != 32:
         raise ValueError(f"backbone_stride must be 16 or 32, got {cfg.backbone_stride}")
+    if cfg.skip_block:
+        if cfg.backbone_stride != 16:
+            raise ValueError("skip_block needs backbone_stride 16 (block 13 and the dilated last stage share it)")
+        if not 1 <= cfg.skip_block < len(features):
+            raise ValueError(f"skip_block must be in 1..{len(features) - 1}, got {cfg.skip_block}")
+        features = SkipFeatures(features, cfg.skip_block)
     backbone = ReducedBackbone(features, cfg.reduced_channels)
     anchors = AnchorGenerator(sizes=(tuple(cfg.anchor_sizes),), aspect_ratios=(tuple(cfg.aspect_ratios),))
     roi_pool = MultiScaleRoIAlign(featmap_names=["0"], output_size=cfg.roi_output_size, sampling_ratio=2)

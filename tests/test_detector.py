@@ -102,3 +102,23 @@ def test_committed_checkpoint_matches_its_model_card():
     assert f"`{model_id(model)}`" in text
     assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
     assert re.search(r"mean \*\*\d+\.\d / \d+\.\d\*\*", text)
+
+
+def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
+    """A few iterations on a few photos: the real training path end to end (checkpoint, card, AP)."""
+    import hashlib
+
+    from shared.paths import aquarium_dir
+    from shared.weights import weights_path
+    from services.train_base import main as train_base
+
+    if not weights_path().exists() or not (aquarium_dir() / "train").is_dir():
+        pytest.skip("needs the ImageNet weights (make setup) and the aquarium data set")
+    out = tmp_path / "m.pt"
+    assert train_base(["--max-images", "4", "--iters", "3", "--batch", "2", "--input-size", "128",
+                       "--out", str(out)]) == 0
+    model = load_checkpoint(out)
+    assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
+    card = (tmp_path / "MODEL_CARD.md").read_text()
+    assert hashlib.sha256(out.read_bytes()).hexdigest() in card and f"`{model_id(model)}`" in card
+    assert "adamw" in card

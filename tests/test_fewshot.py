@@ -48,7 +48,10 @@ def test_cached_feature_loss_equals_full_forward_loss(tiny):
 def test_fine_tuning_on_cache_lowers_the_loss(tiny):
     pred = CosineBoxPredictor(last_layer(tiny).in_features, ["a", "b"], novel_capacity=2)
     ft = FineTuner(pred, lr=0.05, seed=0)
-    ft.add(cache_image(tiny, _image(1), np.array([[40, 30, 100, 80]], np.float32), ["a"], key="1"))
+    c = cache_image(tiny, _image(1), np.array([[40, 30, 100, 80]], np.float32), ["a"], key="1")
+    # a random backbone gives every RoI nearly the same feature; distinct ones make the loss learnable
+    c.features = torch.randn(c.features.shape, generator=torch.Generator().manual_seed(0))
+    ft.add(c)
     first = np.mean([ft.step(["1"]) for _ in range(3)])
     for _ in range(60):
         ft.step(["1"])
