@@ -87,7 +87,8 @@ services:
 
   link:
     <<: *airint
-    command: ["airint", "link", "relay", "--listen", "0.0.0.0:7448", "--upstream", "base-router:7450"]
+    # control API on the container's networks so the UI's link panel reaches it (a demo emulator)
+    command: ["airint", "link", "relay", "--listen", "0.0.0.0:7448", "--upstream", "base-router:7450", "--control", "0.0.0.0:7480"]
     volumes:
       - ./shared/airint.toml:/config/airint.toml:ro
     networks: [robot, base]
@@ -133,7 +134,9 @@ services:
 
   ui:
     <<: [*airint, *base-volumes]
-    command: ["airint", "ui", "--host", "0.0.0.0", "--port", "8000", "--connect", "tcp/base-router:7449"]
+    # the link panel drives robot1's link; add "--link-control", "robot2=link2:7480" with the robot2 profile
+    command: ["airint", "ui", "--host", "0.0.0.0", "--port", "8000", "--connect", "tcp/base-router:7449",
+              "--link-control", "robot1=link:7480"]
     networks: [base]
     ports: ["127.0.0.1:8000:8000"]      # published on the host's localhost only
     depends_on: [base-router, inbox]

@@ -155,3 +155,20 @@ def test_dockerfile_matches_the_pins():
     assert text.startswith("#") and "FROM python:3.11-slim" in text
     assert "torch==2.14.1" in text and "torchvision==0.29.1" in text
     assert "airint fetch-weights" in text
+
+
+def test_the_ui_link_panel_reaches_a_link_control_api():
+    ui = SERVICES["ui"]
+    targets = [ui["command"][i + 1] for i, w in enumerate(ui["command"]) if w == "--link-control"]
+    assert targets, "the UI's link panel has no link to drive"
+    for t in targets:
+        robot, _, address = t.rpartition("=")
+        host, port = address.rsplit(":", 1)
+        link = SERVICES.get(host)
+        assert link is not None and kind(link["command"]) == "link", f"{t}: {host} is not a link service"
+        control = flag(link["command"], "--control")
+        assert control == f"0.0.0.0:{port}", f"{host}'s control API must listen on 0.0.0.0:{port}, not {control}"
+        assert set(link["networks"]) & set(ui["networks"]), f"the UI cannot reach {host}"
+        carried = {flag(s["command"], "--robot-id") for s in SERVICES.values()
+                   if flag(s["command"], "--robot-id") and set(s["networks"]) & set(link["networks"])}
+        assert not robot or robot in carried, f"{t}: {host} carries {sorted(carried)}, not {robot}"
