@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import sqlite3
 import subprocess
-import sys
 import threading
 import time
 import urllib.request
@@ -29,7 +27,7 @@ import numpy as np
 from shared.link import LinkSettings
 from services.link.control import LinkControl, serve_control
 from services.link.tun import BASE_IP, NetnsPair, TunForwarder
-from tests.procs import REPO, free_port
+from tests.procs import REPO, Service, free_port, merge_report
 
 ROBOT = "chaosbot"
 ROBOT_ROUTER = "tcp/127.0.0.1:7447"     # inside the robot netns
@@ -57,64 +55,15 @@ def make_frames(folder: Path, n: int, seed: int = 0, size: tuple[int, int] = (32
     return folder
 
 
-class NsProcess:
-    """``ip netns exec NS python -m MODULE ARGS`` with its output captured (like tests.procs.Service)."""
+class NsProcess(Service):
+    """``ip netns exec NS python -m MODULE ARGS``, its output also in ``LOG_DIR/NAME.log``."""
 
-    def __init__(self, name: str, netns: str, module: str, args: list[str], env: dict | None = None, log_dir: Path | None = None):
-        self.name = name
-        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                    **(env or {})}
-        self.proc = subprocess.Popen(["ip", "netns", "exec", netns, sys.executable, "-m", module, *args], cwd=REPO,
-                                     env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     start_new_session=True)
-        self.lines: list[str] = []
-        self.log = open(log_dir / f"{name}.log", "a") if log_dir else None
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
+    wait_timeout = 60.0
 
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.append(line)
-            if self.log:
-                self.log.write(line)
-                self.log.flush()
-
-    @property
-    def output(self) -> str:
-        return "".join(self.lines)
-
-    def wait_for_output(self, text: str, timeout: float = 60.0) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if text in self.output:
-                return True
-            if self.proc.poll() is not None:
-                return text in self.output
-            time.sleep(0.1)
-        return False
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int | None:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, sig)      # its own session: ip netns exec and python both
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5)
-        self._reader.join(2)
-        if self.log:
-            self.log.close()
-            self.log = None
-        return self.proc.returncode
-
-    def kill(self) -> int | None:
-        return self.stop(signal.SIGKILL)
+    def __init__(self, name: str, netns: str, module: str, args: list[str], env: dict | None = None,
+                 log_dir: Path | None = None):
+        super().__init__(name, args, env, module=module, prefix=["ip", "netns", "exec", netns],
+                         log_path=log_dir / f"{name}.log" if log_dir else None)
 
 
 class World:
@@ -300,10 +249,4 @@ def latency_samples(path: Path) -> list[tuple[float, float]]:
 
 def write_report(scenario: str, result: dict) -> None:
     """Merge one scenario's figures into test-artifacts/chaos-report.json."""
-    REPORT.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        report = json.loads(REPORT.read_text())
-    except (OSError, ValueError):
-        report = {}
-    report[scenario] = {**result, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    REPORT.write_text(json.dumps(report, indent=2, sort_keys=True))
+    merge_report(REPORT, scenario, result)

@@ -166,14 +166,6 @@ def control_latency(robot_ep: str, base_ep: str, seconds: float = 8.0, bulk_byte
 
 def write_link_report(name: str, figures: dict) -> None:
     """Merge measured figures into test-artifacts/link-report.json (the closing note quotes them)."""
-    import json
-    from tests.procs import REPO
+    from tests.procs import REPO, merge_report
 
-    path = REPO / "test-artifacts" / "link-report.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        report = json.loads(path.read_text())
-    except (OSError, ValueError):
-        report = {}
-    report[name] = {**figures, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    path.write_text(json.dumps(report, indent=2, sort_keys=True))
+    merge_report(REPO / "test-artifacts" / "link-report.json", name, figures)

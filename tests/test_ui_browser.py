@@ -7,6 +7,7 @@ types a label, presses Enter, and checks what arrived where. Screenshot: test-ar
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
@@ -40,14 +41,13 @@ def chromium():
             browser.close()
 
 
-@pytest.fixture
-def base_processes(zenoh_router, tmp_path):
-    """`airint base inbox` and `airint ui` on the router, on a store under tmp_path."""
+@contextlib.contextmanager
+def inbox_and_ui(zenoh_router, tmp_path, ui_args=()):
+    """`airint base inbox` and `airint ui` on the router, on a store under tmp_path: the UI's URL."""
     port = free_port()
-    data_dir = str(tmp_path / "base")
-    common = ["--connect", zenoh_router, "--data-dir", data_dir]
+    common = ["--connect", zenoh_router, "--data-dir", str(tmp_path / "base")]
     procs = [Service("inbox", ["base", "inbox", *common]),
-             Service("ui", ["ui", *common, "--port", str(port)])]
+             Service("ui", ["ui", *common, "--port", str(port), *ui_args])]
     url = f"http://127.0.0.1:{port}"
     try:
         def ui_up():
@@ -58,12 +58,18 @@ def base_processes(zenoh_router, tmp_path):
 
         if not wait_until(ui_up, 40, period=0.2):
             pytest.fail("inbox/ui did not start:\n" + "\n".join(f"--- {p.name}\n{p.output}" for p in procs))
-        yield url, zenoh_router
+        yield url
     finally:
         for p in procs:
             p.stop(timeout=10)
         for p in procs:
             assert "Traceback" not in p.output, f"{p.name} crashed:\n{p.output}"
+
+
+@pytest.fixture
+def base_processes(zenoh_router, tmp_path):
+    with inbox_and_ui(zenoh_router, tmp_path) as url:
+        yield url, zenoh_router
 
 
 def test_operator_judges_and_annotates_in_the_browser(chromium, base_processes, tmp_path):
@@ -196,29 +202,14 @@ def base_with_link(zenoh_router, tmp_path):
     from services.link.control import LinkControl, serve_control
 
     control = LinkControl(seed=1)
-    control_port, port = free_port(), free_port()
+    control_port = free_port()
     server = serve_control(control, "127.0.0.1", control_port)
-    common = ["--connect", zenoh_router, "--data-dir", str(tmp_path / "base")]
-    procs = [Service("inbox", ["base", "inbox", *common]),
-             Service("ui", ["ui", *common, "--port", str(port), "--link-control", f"127.0.0.1:{control_port}"])]
-    url = f"http://127.0.0.1:{port}"
     try:
-        def ui_up():
-            try:
-                return httpx.get(f"{url}/api/status", timeout=1).json()["inbox"]["up"]
-            except (httpx.HTTPError, ValueError, KeyError):
-                return False
-
-        if not wait_until(ui_up, 40, period=0.2):
-            pytest.fail("inbox/ui did not start:\n" + "\n".join(f"--- {p.name}\n{p.output}" for p in procs))
-        yield url, zenoh_router, control, server
+        with inbox_and_ui(zenoh_router, tmp_path, ["--link-control", f"127.0.0.1:{control_port}"]) as url:
+            yield url, zenoh_router, control, server
     finally:
         server.shutdown()
         server.server_close()
-        for p in procs:
-            p.stop(timeout=10)
-        for p in procs:
-            assert "Traceback" not in p.output, f"{p.name} crashed:\n{p.output}"
 
 
 def test_link_panel_shows_and_changes_the_link(chromium, base_with_link, tmp_path):
