@@ -44,6 +44,14 @@ def add_fsod_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shots", type=int, nargs="+", default=[1, 2, 3], help="K values: instances per novel class")
     p.add_argument("--ratio", type=float, nargs="+", default=[1, 2, 3], help="AirInteraction mixture ratios r (novel images r times as often)")
     p.add_argument("--seeds", type=int, default=5, help="number of random K-shot draws")
+    p.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed+seeds-1 (split a long run)")
+    p.add_argument("--clock", choices=["cpu", "wall"], default="cpu",
+                   help="budget clock: this thread's CPU time (needs --threads 1; equals wall time on an idle core, "
+                        "and stays fair on a shared machine) or wall time")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the runs already in --json (or its .partial) made with the same settings; run the rest")
+    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                   help="no runs: combine the runs of these result files (same settings) into --json / --plot")
     p.add_argument("--budget", type=float, default=300.0, help="wall-clock seconds of fine-tuning per run")
     p.add_argument("--checkpoints", type=float, nargs="+", default=None,
                    help="seconds at which AP is measured (default 5 10 20 30 60 120 300, up to the budget)")
@@ -54,6 +62,10 @@ def add_fsod_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=0.01, help="SGD learning rate of the last layer")
     p.add_argument("--batch", type=int, default=4, help="images per minibatch")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--imprint", choices=["centred", "plain"], default="centred",
+                   help="imprinted weights: mean box feature minus the shot image's mean background feature, or the plain mean")
+    p.add_argument("--fixed", choices=["base", "none"], default="base",
+                   help="rows of the last layer fine-tuning leaves as they are: background + base classes, or none (TFA's protocol)")
     p.add_argument("--methods", default="tfa,air,imprint", help="comma-separated subset of tfa, air, imprint")
     p.add_argument("--json", default=None, help="write all results here")
     p.add_argument("--plot", default=None, help="write the AP-over-time figure (PNG) here")

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from shared.detdata import ProgressBar, build_eval_cache, coco_ap, load_split, predict_from_cache
-from shared.detector import last_layer, load_checkpoint, read_bgr
+from shared.detector import last_layer, load_checkpoint, model_id, read_bgr
 from shared.fewshot import FineTuner, TFASampler, WeightedMixtureSampler, cache_image, imprint, k_shot_images
 from services.detector_args import add_fsod_arguments as add_arguments  # noqa: F401 (main, tests)
 from shared.paths import aquarium_dir
@@ -38,38 +38,45 @@ DEFAULT_CHECKPOINTS = (5, 10, 20, 30, 60, 120, 300)
 
 
 class Clock:
-    """Wall clock that stops while we evaluate."""
+    """A stopwatch that stops while we evaluate.
 
-    def __init__(self):
+    ``cpu``: this thread's CPU time. With one torch thread every operation runs in the calling
+    thread, so on an idle core it reads the same as a wall clock; on a shared machine (two seeds
+    in parallel, CI beside it) it still charges a run only for its own work.
+    """
+
+    def __init__(self, kind: str = "wall"):
+        self._read = time.thread_time if kind == "cpu" else time.perf_counter
         self.t = 0.0
         self._start = None
 
     def run(self):
-        self._start = time.perf_counter()
+        self._start = self._read()
 
     def pause(self):
         if self._start is not None:
-            self.t += time.perf_counter() - self._start
+            self.t += self._read() - self._start
             self._start = None
 
     def now(self) -> float:
-        return self.t + (time.perf_counter() - self._start if self._start is not None else 0.0)
+        return self.t + (self._read() - self._start if self._start is not None else 0.0)
 
 
 class ShotCache:
     """Memoised frozen-part caches; the time each took is charged to the run that uses it."""
 
-    def __init__(self, model, images):
+    def __init__(self, model, images, clock: str = "wall"):
         self.model, self.images, self.memo = model, images, {}
+        self._read = time.thread_time if clock == "cpu" else time.perf_counter
 
     def get(self, i: int, box_idx: list[int], kind: str):
         key = (i, tuple(box_idx))
         if key not in self.memo:
             im = self.images[i]
-            t = time.perf_counter()
+            t = self._read()
             c = cache_image(self.model, read_bgr(im.path), im.boxes[box_idx], [im.labels[j] for j in box_idx],
                             key=f"{i}:{','.join(map(str, box_idx))}", kind=kind)
-            self.memo[key] = (c, time.perf_counter() - t)
+            self.memo[key] = (c, self._read() - t)
         c, dt = self.memo[key]
         c.kind = kind
         return c, dt
@@ -82,19 +89,22 @@ def evaluate(model, ec, eval_imgs, predictor, classes):
 def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, novel, checkpoints, args, seed):
     """One run; returns {'curve': [(t, AP, AP50)], 'final': ap dict, 'base_after': ap dict}."""
     pred = copy.deepcopy(last_layer(model))
-    clock = Clock()
+    clock = Clock(args.clock)
     curve = []
-    ft = FineTuner(pred, lr=args.lr, seed=seed)
+    fixed = [0] + [pred.slot_of(c) for c in args.base_list] if args.fixed == "base" else []
+    ft = FineTuner(pred, lr=args.lr, seed=seed, fixed_slots=fixed)
+    centred = args.imprint == "centred"
     base_items = [(i, b, "base") for i, b in shots_base]
     if method == "imprint":
-        feats = {}
+        feats, bgs = {}, {}
         for i, b in shots_novel:
             c, _ = cache.get(i, b, "novel")
             for lab in set(c.gt_labels):
                 feats.setdefault(lab, []).append(c.gt_features(lab))
+                bgs.setdefault(lab, []).append(c.background_features())
         for lab in novel:
             if lab in feats:
-                imprint(pred, lab, torch.cat(feats[lab]))
+                imprint(pred, lab, torch.cat(feats[lab]), torch.cat(bgs[lab]) if centred else None)
         ap = evaluate(model, ec, eval_imgs, pred, novel)
         return {"curve": [(t, ap["AP"], ap["AP50"]) for t in checkpoints], "final": ap,
                 "base_after": evaluate(model, ec, eval_imgs, pred, args.base_list), "iterations": 0}
@@ -126,7 +136,7 @@ def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, nov
             clock.t += dt
             for lab in sorted(set(c.gt_labels)):
                 if pred.slot_of(lab) is None:
-                    imprint(pred, lab, c.gt_features(lab))  # instant class
+                    imprint(pred, lab, c.gt_features(lab), c.background_features() if centred else None)
             ft.add(c)
             sampler.add(c.key, "novel")
         if clock.now() >= ck[0]:
@@ -205,7 +215,77 @@ def plot(summary: dict, path: str, shots) -> None:
     fig.savefig(path, dpi=110)
 
 
+SETTINGS = ("model_id", "base", "novel", "budget_s", "checkpoints_s", "arrival_s", "lr", "batch", "imprint", "fixed",
+            "clock", "train_splits", "eval_splits", "eval_images")
+
+
+def group_runs(records: list[dict]) -> dict:
+    """[{seed, shots, method, ...}] -> {(K, method): [runs in seed order]} in table order."""
+    order = {"tfa": 0, "imprint": 2}
+    out: dict = {}
+    for r in sorted(records, key=lambda r: (r["shots"], order.get(r["method"], 1), r["method"], r["seed"])):
+        out.setdefault((r["shots"], r["method"]), []).append(r)
+    return out
+
+
+def assemble(settings: dict, records: list[dict], base_before: dict, command: str, dataset: str) -> dict:
+    runs = group_runs(records)
+    summary = summarise(runs, settings["novel"])
+    return {"command": command, "dataset": dataset, **settings, "seeds": sorted({r["seed"] for r in records}),
+            "base_before": base_before, "summary": summary, "runs": records,
+            "table": format_table(summary, base_before, settings["novel"]) if summary else ""}
+
+
+def load_results(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"{path}: not a results file of airint eval fsod ({e})")
+
+
+def check_same(settings: dict, other: dict, where: str) -> None:
+    diff = [k for k in SETTINGS if other.get(k) != settings.get(k)]
+    if diff:
+        raise SystemExit(f"{where} was made with other settings ({', '.join(f'{k}: {other.get(k)!r} vs {settings.get(k)!r}' for k in diff)})")
+
+
+def merge(args) -> dict:
+    """Combine the runs of several result files (made with the same settings) into one table."""
+    files = [(f, load_results(Path(f))) for f in args.merge]
+    missing = [f for f, r in files if r is None]
+    if missing:
+        raise SystemExit(f"no such results file: {', '.join(missing)}")
+    settings = {k: files[0][1].get(k) for k in SETTINGS}
+    seen: dict = {}
+    for f, r in files:
+        check_same(settings, r, f)
+        for run_ in r.get("runs", []):
+            seen.setdefault((run_["seed"], run_["shots"], run_["method"]), run_)  # first file wins a duplicate
+    result = assemble(settings, list(seen.values()), files[0][1]["base_before"], " ".join(sys.argv),
+                      files[0][1].get("dataset", ""))
+    result["merged_from"] = [f for f, _ in files]
+    write_outputs(args, result)
+    return result
+
+
+def write_outputs(args, result: dict, partial: bool = False) -> None:
+    if args.json:
+        path = Path(args.json + ".partial" if partial else args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(path)
+    if args.plot and not partial and result["summary"]:
+        plot(result["summary"], args.plot, sorted({s["shots"] for s in result["summary"].values()}))
+
+
 def run(args) -> dict:
+    if getattr(args, "merge", None):
+        return merge(args)
+    if args.clock == "cpu" and args.threads != 1:
+        raise SystemExit("--clock cpu measures this thread only: use --threads 1 (or --clock wall)")
     torch.set_num_threads(max(1, args.threads))
     base = [c.strip() for c in args.base.split(",") if c.strip()]
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
@@ -219,47 +299,58 @@ def run(args) -> dict:
     eval_imgs, _ = load_split(dataset, args.eval_splits.split(","), keep=base + novel)
     if args.max_eval_images:
         eval_imgs = eval_imgs[: args.max_eval_images]
-    ec = build_eval_cache(model, eval_imgs)
-    base_before = evaluate(model, ec, eval_imgs, last_layer(model), base)
     checkpoints = sorted(args.checkpoints or [t for t in DEFAULT_CHECKPOINTS if t <= args.budget])
     if not checkpoints or checkpoints[-1] < args.budget:
         checkpoints.append(args.budget)
+    settings = {"model_id": model_id(model), "base": base, "novel": novel, "budget_s": args.budget,
+                "checkpoints_s": checkpoints, "arrival_s": args.arrival, "lr": args.lr, "batch": args.batch,
+                "imprint": args.imprint, "fixed": args.fixed, "clock": args.clock,
+                "train_splits": args.train_splits, "eval_splits": args.eval_splits, "eval_images": len(eval_imgs)}
+    records: list[dict] = []
+    if args.resume:
+        if not args.json:
+            raise SystemExit("--resume needs --json (the results file to continue)")
+        for path in (Path(args.json), Path(args.json + ".partial")):
+            old = load_results(path)
+            if old is not None:
+                check_same(settings, old, str(path))
+                have = {(r["seed"], r["shots"], r["method"]) for r in records}
+                records += [r for r in old.get("runs", []) if (r["seed"], r["shots"], r["method"]) not in have]
+        print(f"eval fsod: resuming with {len(records)} finished runs", file=sys.stderr)
+    ec = build_eval_cache(model, eval_imgs)
+    base_before = evaluate(model, ec, eval_imgs, last_layer(model), base)
     chosen = set(args.methods.split(","))
     methods = (["tfa"] if "tfa" in chosen else []) + ([f"air-r{r:g}" for r in args.ratio] if "air" in chosen else []) \
         + (["imprint"] if "imprint" in chosen else [])
-    cache = ShotCache(model, train_imgs)
-    runs: dict = {}
-    n_runs = args.seeds * len(args.shots) * len(methods)
-    bar = ProgressBar(n_runs, "eval fsod")
-    est = (len(methods) - 1) * args.budget * args.seeds * len(args.shots)
-    print(f"eval fsod: {n_runs} runs, >= {est / 60:.0f} min of fine-tuning budget", file=sys.stderr)
-    for seed in range(args.seeds):
+    cache = ShotCache(model, train_imgs, args.clock)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    done = {(r["seed"], r["shots"], r["method"]) for r in records}
+    todo = [(sd, k, m) for sd in seeds for k in args.shots for m in methods if (sd, k, m) not in done]
+    bar = ProgressBar(len(todo), "eval fsod")
+    est = sum(args.budget for _, _, m in todo if m != "imprint")
+    print(f"eval fsod: {len(todo)} runs, >= {est / 60:.0f} min of fine-tuning budget", file=sys.stderr)
+    for seed in seeds:
         for k in args.shots:
+            if all((seed, k, m) in done for m in methods):
+                continue
             shots_novel = []
             per_class = {c: k_shot_images(train_imgs, c, k, seed) for c in novel}
             for j in range(max((len(v) for v in per_class.values()), default=0)):  # interleave classes
                 shots_novel += [v[j] for v in per_class.values() if j < len(v)]
             shots_base = [s for c in base for s in k_shot_images(train_imgs, c, k, seed + 1000)]
             for m in methods:
+                if (seed, k, m) in done:
+                    continue
                 r = run_method(m, model, ec, eval_imgs, shots_novel, shots_base, cache, novel, checkpoints, args, seed)
-                runs.setdefault((k, m), []).append(r)
+                records.append({"seed": seed, "shots": k, "method": m, **r})
                 bar.update(postfix=f"seed {seed} {k}-shot {m} AP50 {r['final']['AP50']:.1f}")
-                if args.json:  # partial results survive an interrupted run
-                    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-                    Path(args.json + ".partial").write_text(json.dumps(
-                        {"base_before": base_before, "summary": summarise(runs, novel),
-                         "table": format_table(summarise(runs, novel), base_before, novel)}, indent=1))
+                # partial results survive an interrupted run (--resume continues from them)
+                write_outputs(args, assemble(settings, records, base_before, " ".join(sys.argv), dataset), partial=True)
     bar.close()
-    summary = summarise(runs, novel)
-    result = {"command": " ".join(sys.argv), "dataset": dataset, "checkpoint": args.checkpoint, "base": base,
-              "novel": novel, "budget_s": args.budget, "seeds": args.seeds, "arrival_s": args.arrival,
-              "eval_images": len(eval_imgs), "base_before": base_before, "summary": summary,
-              "table": format_table(summary, base_before, novel)}
+    result = assemble(settings, records, base_before, " ".join(sys.argv), dataset)
+    write_outputs(args, result)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=1))
-    if args.plot:
-        plot(summary, args.plot, args.shots)
+        Path(args.json + ".partial").unlink(missing_ok=True)
     return result
 
 

@@ -49,6 +49,10 @@ class ImageCache:
         idx = [i for i, l in enumerate(self.gt_labels) if l == label]
         return f[idx]
 
+    def background_features(self) -> torch.Tensor:
+        """Box-head features of the proposals that match no box (IoU < 0.5): this image's background."""
+        return self.features[self.matched < 0]
+
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in (self.proposals, self.features, self.matched, self.reg_targets))
 
@@ -189,16 +193,26 @@ class WeightedMixtureSampler:
 # ---------------------------------------------------------------------------------------------
 # Imprinting
 # ---------------------------------------------------------------------------------------------
-def imprint_weight(features: torch.Tensor) -> torch.Tensor:
-    """Mean of the L2-normalised box-head features, normalised (Qi et al.'s weight imprinting)."""
+def imprint_weight(features: torch.Tensor, background: torch.Tensor | None = None) -> torch.Tensor:
+    """Qi et al.'s weight imprinting: the normalised mean of the L2-normalised box features.
+
+    ``background`` (box-head features of background RoIs, e.g. the shot image's other proposals):
+    their normalised mean is subtracted first ("centred" imprinting). Box-head features come out of
+    a ReLU, so every RoI has a large cosine with a plain imprinted weight and the new class fires on
+    everything; the difference points from "any RoI" to "this object" (docs/detector.md).
+    """
     if features.numel() == 0:
         raise ValueError("imprinting needs at least one box")
-    return F.normalize(F.normalize(features.float(), dim=1).mean(0), dim=0)
+    w = F.normalize(features.float(), dim=1).mean(0)
+    if background is not None and len(background):
+        w = w - F.normalize(background.float(), dim=1).mean(0)
+    return F.normalize(w, dim=0)
 
 
-def imprint(predictor: CosineBoxPredictor, name: str, features: torch.Tensor) -> int:
+def imprint(predictor: CosineBoxPredictor, name: str, features: torch.Tensor,
+            background: torch.Tensor | None = None) -> int:
     """Add (or re-imprint) class ``name`` from its boxes' features; grow if needed; return its slot."""
-    w = imprint_weight(features)
+    w = imprint_weight(features, background)
     slot = predictor.slot_of(name)
     if slot is None:
         return predictor.add_class(name, w)
@@ -211,12 +225,18 @@ def imprint(predictor: CosineBoxPredictor, name: str, features: torch.Tensor) ->
 # Fine-tuner
 # ---------------------------------------------------------------------------------------------
 class FineTuner:
-    """SGD on the cosine last layer over a pool of :class:`ImageCache`."""
+    """SGD on the cosine last layer over a pool of :class:`ImageCache`.
+
+    ``fixed_slots``: slots whose classifier and regression rows stay as they are (e.g. background
+    and the base classes, so that fine-tuning on a few K-shot base images cannot forget them; the
+    TFA protocol trains every row). Only the other rows move.
+    """
 
     def __init__(self, predictor: CosineBoxPredictor, lr: float = 0.01, momentum: float = 0.9,
                  weight_decay: float = 1e-4, rois_per_image: int = 128, positive_fraction: float = 0.25,
-                 seed: int = 0):
+                 seed: int = 0, fixed_slots: Sequence[int] = ()):
         self.predictor = predictor
+        self.fixed_slots = sorted(set(int(s) for s in fixed_slots))
         self.lr, self.momentum, self.weight_decay = lr, momentum, weight_decay
         self.rois_per_image = rois_per_image
         self.positive_fraction = positive_fraction
@@ -257,7 +277,18 @@ class FineTuner:
         loss = cls_loss + box_loss
         self.opt.zero_grad()
         loss.backward()
+        if self.fixed_slots:
+            p = self.predictor
+            fixed = torch.tensor(self.fixed_slots)
+            keep_w = p.cls_weight.data[fixed].clone()
+            keep_b = p.bbox_pred.weight.data.view(p.num_slots, 4, -1)[fixed].clone()
+            keep_bb = p.bbox_pred.bias.data.view(p.num_slots, 4)[fixed].clone()
         self.opt.step()
+        if self.fixed_slots:  # restore after the step: momentum and weight decay move them too
+            with torch.no_grad():
+                p.cls_weight.data[fixed] = keep_w
+                p.bbox_pred.weight.data.view(p.num_slots, 4, -1)[fixed] = keep_b
+                p.bbox_pred.bias.data.view(p.num_slots, 4)[fixed] = keep_bb
         self.iteration += 1
         self.last_loss = float(loss.detach())
         return self.last_loss

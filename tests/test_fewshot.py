@@ -91,6 +91,40 @@ def test_imprinting_sets_the_normalised_mean_and_detects_the_box_class():
     assert slot2 == 3 and p.num_slots >= 4
 
 
+def test_centred_imprint_separates_the_object_from_positive_background():
+    # ReLU features: all positive, so a plain imprint has a high cosine with every RoI
+    gen = torch.Generator().manual_seed(0)
+    common = torch.rand(64, generator=gen) + 0.5
+    bg = (common + 0.3 * torch.rand(200, 64, generator=gen)).relu()
+    obj_dir = torch.zeros(64)
+    obj_dir[:8] = 3.0
+    obj = (common + obj_dir + 0.3 * torch.rand(3, 64, generator=gen)).relu()
+    plain, centred = imprint_weight(obj), imprint_weight(obj, bg)
+    assert torch.allclose(centred, F.normalize(F.normalize(obj, dim=1).mean(0) - F.normalize(bg, dim=1).mean(0), dim=0))
+    cos = lambda w, x: F.normalize(x, dim=1) @ w  # noqa: E731
+    assert cos(plain, bg).mean() > 0.7  # the plain weight "sees" the class everywhere
+    assert cos(centred, bg).max() < cos(centred, obj).min()
+    assert cos(centred, bg).mean() < 0.2
+    assert torch.allclose(imprint_weight(obj, bg[:0]), plain)  # no background RoIs: the plain mean
+
+
+def test_fixed_slots_stay_put_while_the_others_learn(tiny):
+    pred = CosineBoxPredictor(last_layer(tiny).in_features, ["a", "b"], novel_capacity=2)
+    c = cache_image(tiny, _image(1), np.array([[40, 30, 100, 80]], np.float32), ["n"], key="1")
+    c.features = torch.randn(c.features.shape, generator=torch.Generator().manual_seed(0))
+    imprint(pred, "n", c.gt_features("n"), c.background_features())
+    before = {k: v.clone() for k, v in pred.state_dict().items()}
+    ft = FineTuner(pred, lr=0.05, seed=0, fixed_slots=[0, 1, 2])
+    ft.add(c)
+    for _ in range(20):
+        ft.step(["1"])
+    w, bw = pred.cls_weight.data, pred.bbox_pred.weight.data.view(pred.num_slots, 4, -1)
+    assert torch.equal(w[:3], before["cls_weight"][:3])  # background, a, b: momentum and decay too
+    assert torch.equal(bw[:3], before["bbox_pred.weight"].view(pred.num_slots, 4, -1)[:3])
+    assert torch.equal(pred.bbox_pred.bias.data.view(-1, 4)[:3], before["bbox_pred.bias"].view(-1, 4)[:3])
+    assert not torch.equal(w[3], before["cls_weight"][3])  # the novel class trains
+
+
 def test_imprint_gt_features_come_from_the_cache(tiny):
     c = cache_image(tiny, _image(2), np.array([[40, 30, 100, 80], [0, 0, 30, 30]], np.float32), ["n", "a"], key="k")
     assert c.gt_features().shape[0] == 2 and c.gt_features("n").shape[0] == 1

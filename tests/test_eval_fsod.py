@@ -1,0 +1,74 @@
+"""`airint eval fsod` end to end on a few real photos: runs, curves, resume, merge, bad settings."""
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import json
+
+import pytest
+
+from shared.paths import REPO_ROOT, aquarium_dir
+from shared.weights import weights_path
+
+CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def needs_data():
+    if not weights_path().exists() or not (aquarium_dir() / "train").is_dir() or not CHECKPOINT.exists():
+        pytest.skip("needs the ImageNet weights (make setup), the base checkpoint and the aquarium data set")
+
+
+def run(*argv):
+    from services import eval_fsod
+    p = argparse.ArgumentParser()
+    eval_fsod.add_arguments(p)
+    return eval_fsod.run(p.parse_args([str(a) for a in argv]))
+
+
+SMALL = ("--shots", 1, "--ratio", 3, "--methods", "air,imprint", "--budget", 3, "--checkpoints", 1.5, 3,
+         "--arrival", 0.1, "--max-eval-images", 4)
+
+
+def test_runs_resume_and_merge(tmp_path, capsys):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    first = run(*SMALL, "--seeds", 1, "--json", a, "--plot", tmp_path / "a.png")
+    assert [(r["seed"], r["shots"], r["method"]) for r in first["runs"]] == [(0, 1, "air-r3"), (0, 1, "imprint")]
+    air = first["summary"]["1shot/air-r3"]
+    assert air["curve_t"] == [1.5, 3.0] and air["iterations"] > 0 and air["seeds"] == 1
+    assert first["clock"] == "cpu" and first["fixed"] == "base" and first["imprint"] == "centred"
+    assert "| 1 | air-r3 |" in first["table"] and "base AP before fine-tuning" in first["table"]
+    assert (tmp_path / "a.png").stat().st_size > 1000 and not (tmp_path / "a.json.partial").exists()
+    saved = json.loads(a.read_text())
+    assert saved["runs"] == json.loads(json.dumps(first["runs"]))
+
+    # resume: nothing left to run, the same numbers come back
+    again = run(*SMALL, "--seeds", 1, "--json", a, "--resume")
+    assert "resuming with 2 finished runs" in capsys.readouterr().err
+    assert again["summary"]["1shot/air-r3"]["novel_AP50"] == air["novel_AP50"]
+
+    # another seed in another file, then one table of both
+    run(*SMALL, "--seeds", 1, "--first-seed", 1, "--json", b)
+    both = run("--merge", a, b, "--json", tmp_path / "ab.json")
+    assert both["seeds"] == [0, 1] and both["summary"]["1shot/air-r3"]["seeds"] == 2
+    assert len(both["runs"]) == 4 and json.loads((tmp_path / "ab.json").read_text())["merged_from"] == [str(a), str(b)]
+
+    # results made with other settings are refused, with what differs
+    other = json.loads(b.read_text())
+    other["budget_s"] = 300.0
+    (tmp_path / "c.json").write_text(json.dumps(other))
+    with pytest.raises(SystemExit, match="budget_s"):
+        run("--merge", a, tmp_path / "c.json", "--json", tmp_path / "ac.json")
+    with pytest.raises(SystemExit, match="budget_s"):
+        run(*SMALL, "--budget", 1.0, "--seeds", 1, "--json", a, "--resume")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="not a results file"):
+        run("--merge", a, tmp_path / "bad.json")
+    with pytest.raises(SystemExit, match="no such results file"):
+        run("--merge", a, tmp_path / "missing.json")
+
+
+def test_cpu_clock_needs_one_thread():
+    with pytest.raises(SystemExit, match="--threads 1"):
+        run(*SMALL, "--seeds", 1, "--threads", 2)
