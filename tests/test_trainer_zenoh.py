@@ -196,6 +196,8 @@ def test_detector_survives_bad_heads_replies_statuses_and_frames(router, images)
     def on_query(q):
         if replies:
             q.reply(KEYS.head(), replies.pop(0))
+        else:
+            q.reply_err(b"no head for you")
 
     queryable = probe.declare_queryable(KEYS.head(), on_query)
     status = StatusProbe(probe, KEYS.status(ROBOT), "detector")
@@ -213,6 +215,10 @@ def test_detector_survives_bad_heads_replies_statuses_and_frames(router, images)
             put(probe, KEYS.trainer_status(), TrainerStatus(time.time(), "idle", head_version=version + 1).encode(),
                 "status")
         assert not replies and counter("head_version") == 0
+        # an error reply is counted, and nothing else happens
+        put(probe, KEYS.trainer_status(), TrainerStatus(time.time(), "idle", head_version=len(heads) + 2).encode(),
+            "status")
+        assert wait_until(lambda: counter("head_query_errors") == 1, 10), det.output
         # the same heads published on the key
         for payload in heads.values():
             put(probe, KEYS.head(), payload, "weights")

@@ -142,9 +142,13 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
     frames, heads, trainer_up, trainer_status = LatestSlot(), Mailbox(100), Mailbox(100), LatestSlot()
     follower = HeadFollower(core, cfg["detector"]["head_requery_s"])
 
+    query_errors = [0]  # error replies to head queries (counted; a later query or put brings the head)
+
     def on_reply(reply: zenoh.Reply) -> None:  # copy and return
         if reply.ok is not None:
             heads.offer(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+        else:
+            query_errors[0] += 1
 
     def on_token(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -185,7 +189,8 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
                     pub.put(det.encode())
                     meter.tick()
             status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced,
-                                                "head_announced": follower.announced, "head_queries": follower.queries})
+                                                "head_announced": follower.announced, "head_queries": follower.queries,
+                                                "head_query_errors": query_errors[0]})
         token.undeclare()
         for s in subs:
             s.undeclare()
