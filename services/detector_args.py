@@ -66,6 +66,8 @@ def add_fsod_arguments(p: argparse.ArgumentParser) -> None:
                    help="imprinted weights: mean box feature minus the shot image's mean background feature, or the plain mean")
     p.add_argument("--fixed", choices=["base", "none"], default="base",
                    help="rows of the last layer fine-tuning leaves as they are: background + base classes, or none (TFA's protocol)")
+    p.add_argument("--score-thresh", type=float, default=0.5,
+                   help="the robot's score threshold (detector.score_thresh) for the images-hit / false-alarm columns")
     p.add_argument("--methods", default="tfa,air,imprint", help="comma-separated subset of tfa, air, imprint")
     p.add_argument("--json", default=None, help="write all results here")
     p.add_argument("--plot", default=None, help="write the AP-over-time figure (PNG) here")

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torchvision.ops import box_iou
 
 from shared.detdata import ProgressBar, build_eval_cache, coco_ap, load_split, predict_from_cache
 from shared.detector import last_layer, load_checkpoint, model_id, read_bgr
@@ -82,8 +83,39 @@ class ShotCache:
         return c, dt
 
 
-def evaluate(model, ec, eval_imgs, predictor, classes):
-    return coco_ap(eval_imgs, predict_from_cache(model, ec, predictor), predictor.slot_names, classes)
+def evaluate(model, ec, eval_imgs, predictor, classes, thresh: float | None = None):
+    """COCO AP of ``classes``; with ``thresh`` also what the robot would do at that score (see below)."""
+    dets = predict_from_cache(model, ec, predictor)
+    ap = coco_ap(eval_imgs, dets, predictor.slot_names, classes)
+    if thresh is not None:
+        ap["operating"] = operating_point(eval_imgs, dets, predictor.slot_names, classes, thresh)
+    return ap
+
+
+def operating_point(images, dets, slot_names, classes, thresh: float) -> dict:
+    """Per class, at the robot's score threshold: of the images showing it, how many get a box of
+    it at IoU >= 0.5 with one of its boxes (``hit``); of the images without it, how many get a box
+    of it anyway (``false_alarm``). This is what the operator sees and what the filter fuses."""
+    out = {}
+    for c in classes:
+        hit = n_pos = false_alarm = n_neg = 0
+        for im, d in zip(images, dets):
+            named = torch.tensor([slot_names[int(l)] == c for l in d["labels"]], dtype=torch.bool).reshape(-1)
+            mine = named & (d["scores"] >= thresh)
+            gt = [j for j, l in enumerate(im.labels) if l == c]
+            if gt:
+                n_pos += 1
+                if mine.any():
+                    g = torch.as_tensor(im.boxes[gt], dtype=torch.float32)
+                    hit += bool((box_iou(d["boxes"][mine], g) >= 0.5).any())
+            else:
+                n_neg += 1
+                false_alarm += bool(mine.any())
+        out[c] = {"hit": hit, "images": n_pos, "false_alarm": false_alarm, "others": n_neg}
+    rates = [(v["hit"] / v["images"], v["false_alarm"] / max(v["others"], 1)) for v in out.values() if v["images"]]
+    return {"thresh": thresh, "per_class": out,
+            "hit_rate": float(np.mean([h for h, _ in rates])) if rates else float("nan"),
+            "false_alarm_rate": float(np.mean([f for _, f in rates])) if rates else float("nan")}
 
 
 def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, novel, checkpoints, args, seed):
@@ -105,7 +137,7 @@ def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, nov
         for lab in novel:
             if lab in feats:
                 imprint(pred, lab, torch.cat(feats[lab]), torch.cat(bgs[lab]) if centred else None)
-        ap = evaluate(model, ec, eval_imgs, pred, novel)
+        ap = evaluate(model, ec, eval_imgs, pred, novel, args.score_thresh)
         return {"curve": [(t, ap["AP"], ap["AP50"]) for t in checkpoints], "final": ap,
                 "base_after": evaluate(model, ec, eval_imgs, pred, args.base_list), "iterations": 0}
     clock.run()
@@ -142,7 +174,8 @@ def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, nov
         if clock.now() >= ck[0]:
             clock.pause()
             t = ck.pop(0)
-            final = evaluate(model, ec, eval_imgs, pred, novel)  # the last checkpoint is the budget
+            # the last checkpoint is the budget
+            final = evaluate(model, ec, eval_imgs, pred, novel, args.score_thresh if not ck else None)
             curve.append((t, final["AP"], final["AP50"]))
             clock.run()
             continue
@@ -163,7 +196,12 @@ def summarise(runs: dict, novel) -> dict:
         curve50 = np.array([[c[2] for c in r["curve"]] for r in rs])
         per_class = {c: {"AP50": float(np.mean([r["final"]["per_class"][c]["AP50"] for r in rs])),
                          "AP": float(np.mean([r["final"]["per_class"][c]["AP"] for r in rs]))} for c in novel}
+        op = [r["final"]["operating"] for r in rs if "operating" in r["final"]]  # absent in older files
+        hit = np.array([o["hit_rate"] for o in op]) if op else np.array([np.nan])
+        fa = np.array([o["false_alarm_rate"] for o in op]) if op else np.array([np.nan])
         out[f"{k}shot/{m}"] = {"shots": k, "method": m, "seeds": len(rs),
+                               "hit_rate": [float(hit.mean()), float(hit.std())],
+                               "false_alarm_rate": [float(fa.mean()), float(fa.std())],
                                "novel_AP": [float(ap.mean()), float(ap.std())],
                                "novel_AP50": [float(ap50.mean()), float(ap50.std())],
                                "base_AP_after": [float(base.mean()), float(base.std())],
@@ -176,15 +214,23 @@ def summarise(runs: dict, novel) -> dict:
 
 
 def format_table(summary: dict, base_before: dict, novel) -> str:
-    lines = ["| shots | method | novel AP50 | novel AP | base AP after | " + " | ".join(f"{c} AP50" for c in novel) + " |",
-             "|---|---|---|---|---|" + "---|" * len(novel)]
+    def pct(v):
+        return "–" if np.isnan(v[0]) else f"{100 * v[0]:.0f} %"
+
+    lines = ["| shots | method | novel AP50 | novel AP | base AP after | " + " | ".join(f"{c} AP50" for c in novel)
+             + " | images hit | false alarms |",
+             "|---|---|---|---|---|" + "---|" * len(novel) + "---|---|"]
     for s in summary.values():
         pc = " | ".join(f"{s['per_class'][c]['AP50']:.1f}" for c in novel)
         lines.append(f"| {s['shots']} | {s['method']} | {s['novel_AP50'][0]:.1f} ± {s['novel_AP50'][1]:.1f} | "
-                     f"{s['novel_AP'][0]:.1f} ± {s['novel_AP'][1]:.1f} | {s['base_AP_after'][0]:.1f} | {pc} |")
-    lines.append(f"\nbase AP before fine-tuning: {base_before['AP']:.1f} (AP50 {base_before['AP50']:.1f})")
+                     f"{s['novel_AP'][0]:.1f} ± {s['novel_AP'][1]:.1f} | {s['base_AP_after'][0]:.1f} | {pc} | "
+                     f"{pct(s.get('hit_rate', [np.nan]))} | {pct(s.get('false_alarm_rate', [np.nan]))} |")
+    lines.append(f"\nbase AP before fine-tuning: {base_before['AP']:.1f} (AP50 {base_before['AP50']:.1f}). "
+                 "Images hit: of the eval images showing a novel class, the share with a box of it at IoU >= 0.5 "
+                 "scored at or above the robot's threshold; false alarms: of the images without it, the share "
+                 "with such a box anyway (mean over the novel classes and seeds; – = not measured).")
     t = next(iter(summary.values()))["curve_t"]
-    lines.append("\nnovel AP50 at wall-clock seconds (mean over seeds):\n")
+    lines.append("\nnovel AP50 after so many seconds of fine-tuning on the budget clock (mean over seeds):\n")
     lines.append("| shots | method | " + " | ".join(f"{x:g}s" for x in t) + " |")
     lines.append("|---|---|" + "---|" * len(t))
     for s in summary.values():
@@ -205,7 +251,7 @@ def plot(summary: dict, path: str, shots) -> None:
             ax.plot(s["curve_t"], m, marker="o", label=s["method"])
             ax.fill_between(s["curve_t"], m - sd, m + sd, alpha=0.15)
         ax.set_xscale("log")
-        ax.set_xlabel("wall-clock seconds of fine-tuning")
+        ax.set_xlabel("seconds of fine-tuning (budget clock)")
         ax.set_ylabel("novel AP50")
         ax.set_title(f"{k}-shot")
         ax.grid(alpha=0.3)
@@ -216,7 +262,8 @@ def plot(summary: dict, path: str, shots) -> None:
 
 
 SETTINGS = ("model_id", "base", "novel", "budget_s", "checkpoints_s", "arrival_s", "lr", "batch", "imprint", "fixed",
-            "clock", "train_splits", "eval_splits", "eval_images")
+            "clock", "train_splits", "eval_splits", "eval_images", "score_thresh")
+SETTING_DEFAULTS = {"score_thresh": 0.5}  # settings older result files lack
 
 
 def group_runs(records: list[dict]) -> dict:
@@ -246,7 +293,7 @@ def load_results(path: Path) -> dict | None:
 
 
 def check_same(settings: dict, other: dict, where: str) -> None:
-    diff = [k for k in SETTINGS if other.get(k) != settings.get(k)]
+    diff = [k for k in SETTINGS if other.get(k, SETTING_DEFAULTS.get(k)) != settings.get(k, SETTING_DEFAULTS.get(k))]
     if diff:
         raise SystemExit(f"{where} was made with other settings ({', '.join(f'{k}: {other.get(k)!r} vs {settings.get(k)!r}' for k in diff)})")
 
@@ -257,7 +304,7 @@ def merge(args) -> dict:
     missing = [f for f, r in files if r is None]
     if missing:
         raise SystemExit(f"no such results file: {', '.join(missing)}")
-    settings = {k: files[0][1].get(k) for k in SETTINGS}
+    settings = {k: files[0][1].get(k, SETTING_DEFAULTS.get(k)) for k in SETTINGS}
     seen: dict = {}
     for f, r in files:
         check_same(settings, r, f)
@@ -304,7 +351,7 @@ def run(args) -> dict:
         checkpoints.append(args.budget)
     settings = {"model_id": model_id(model), "base": base, "novel": novel, "budget_s": args.budget,
                 "checkpoints_s": checkpoints, "arrival_s": args.arrival, "lr": args.lr, "batch": args.batch,
-                "imprint": args.imprint, "fixed": args.fixed, "clock": args.clock,
+                "imprint": args.imprint, "fixed": args.fixed, "clock": args.clock, "score_thresh": args.score_thresh,
                 "train_splits": args.train_splits, "eval_splits": args.eval_splits, "eval_images": len(eval_imgs)}
     records: list[dict] = []
     if args.resume:

@@ -39,6 +39,9 @@ def test_runs_resume_and_merge(tmp_path, capsys):
     assert air["curve_t"] == [1.5, 3.0] and air["iterations"] > 0 and air["seeds"] == 1
     assert first["clock"] == "cpu" and first["fixed"] == "base" and first["imprint"] == "centred"
     assert "| 1 | air-r3 |" in first["table"] and "base AP before fine-tuning" in first["table"]
+    op = first["runs"][0]["final"]["operating"]
+    assert op["thresh"] == 0.5 and set(op["per_class"]) == {"puffin", "starfish", "stingray"}
+    assert all(v["images"] + v["others"] == 4 for v in op["per_class"].values())
     assert (tmp_path / "a.png").stat().st_size > 1000 and not (tmp_path / "a.json.partial").exists()
     saved = json.loads(a.read_text())
     assert saved["runs"] == json.loads(json.dumps(first["runs"]))
@@ -67,6 +70,31 @@ def test_runs_resume_and_merge(tmp_path, capsys):
         run("--merge", a, tmp_path / "bad.json")
     with pytest.raises(SystemExit, match="no such results file"):
         run("--merge", a, tmp_path / "missing.json")
+
+
+def test_operating_point_counts_images_hit_and_false_alarms():
+    import numpy as np
+    import torch
+
+    from shared.detdata import LabelledImage
+    from services.eval_fsod import operating_point
+
+    star = LabelledImage("a.jpg", 100, 100, np.array([[10, 10, 50, 50]], np.float32), ["starfish"])
+    empty = LabelledImage("b.jpg", 100, 100, np.zeros((0, 4), np.float32), [])
+    names = ["__background__", "fish", "starfish"]
+
+    def det(boxes, scores, labels):
+        return {"boxes": torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4), "scores": torch.tensor(scores),
+                "labels": torch.tensor(labels, dtype=torch.int64)}
+
+    hit = det([[12, 10, 50, 52], [60, 60, 90, 90]], [0.6, 0.9], [2, 1])    # right box, right class
+    miss = det([[60, 60, 90, 90]], [0.9], [2])                             # right class, wrong place
+    low = det([[12, 10, 50, 52]], [0.4], [2])                              # below the threshold
+    none = det([], [], [])
+    r = operating_point([star, star, star, empty, empty, empty], [hit, miss, low, low, miss, none],
+                        names, ["starfish"], 0.5)
+    assert r["per_class"]["starfish"] == {"hit": 1, "images": 3, "false_alarm": 1, "others": 3}
+    assert abs(r["hit_rate"] - 1 / 3) < 1e-9 and abs(r["false_alarm_rate"] - 1 / 3) < 1e-9
 
 
 def test_cpu_clock_needs_one_thread():
