@@ -52,7 +52,7 @@ def add_fsod_arguments(p: argparse.ArgumentParser) -> None:
                    help="keep the runs already in --json (or its .partial) made with the same settings; run the rest")
     p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
                    help="no runs: combine the runs of these result files (same settings) into --json / --plot")
-    p.add_argument("--budget", type=float, default=300.0, help="wall-clock seconds of fine-tuning per run")
+    p.add_argument("--budget", type=float, default=300.0, help="seconds of fine-tuning per run, on --clock")
     p.add_argument("--checkpoints", type=float, nargs="+", default=None,
                    help="seconds at which AP is measured (default 5 10 20 30 60 120 300, up to the budget)")
     p.add_argument("--arrival", type=float, default=3.0, help="AirInteraction: seconds between arriving shots")

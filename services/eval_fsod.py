@@ -2,7 +2,7 @@
 
 For each seed and K, K shots (instances) per novel class are drawn from the train split
 (TFA's rule, :func:`shared.fewshot.k_shot_images`), plus a K-shot set of the base classes that
-every method fine-tunes with (against forgetting). Methods, each given the same wall-clock budget:
+every method fine-tunes with (against forgetting). Methods, each given the same time budget:
 
 * ``tfa``: the whole balanced K-shot set from the start, uniform minibatches, novel weights random.
 * ``air-r{r}``: the novel shots arrive online (one every ``--arrival`` s, classes interleaved);
@@ -10,9 +10,10 @@ every method fine-tunes with (against forgetting). Methods, each given the same 
   with novel images ``r`` times as often (weighted mixture).
 * ``imprint``: all shots imprinted, no training.
 
-The clock counts fine-tuning and caching (the frozen part of each shot image runs once), not
-evaluation. AP (0.5:0.95) and AP50 through pycocotools on the eval splits, per novel class and
-mean; base AP before and after (forgetting); AP at wall-clock checkpoints.
+The clock (``--clock``: this thread's CPU time by default, or wall time) counts fine-tuning and
+caching (the frozen part of each shot image runs once), not evaluation. AP (0.5:0.95) and AP50
+through pycocotools on the eval splits, per novel class and mean; base AP before and after
+(forgetting); AP at clock checkpoints; images hit and false alarms at the robot's threshold.
 """
 from __future__ import annotations
 
