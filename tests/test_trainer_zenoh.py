@@ -17,6 +17,7 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+from torchvision.ops import box_iou
 
 from shared.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
@@ -128,23 +129,31 @@ def test_annotation_to_robot_detection_with_restarts(router, images, tmp_path):
         versions = [decode(HeadUpdate, p).version for _, p in heads.drain()]
         assert versions and versions == sorted(versions)
         print(f"annotation -> imprinted head on the robot: {imprint_latency:.2f} s")
-        # the robot detects the new class on held-out photos
-        found, seq = [], 0
+        # the robot detects the new class on held-out photos: a box of it on one of its instances
+        found, correct, seq = [], [], 0
 
         def detected():
             nonlocal seq
             for _, p in dets.drain():
                 d = decode(Detections, p)
-                found.extend(b for b in d.boxes if b["label"] == NOVEL)
-            if not found:
+                im = held_out[d.seq % len(held_out)]
+                gt = torch.as_tensor(im.boxes[[j for j, l in enumerate(im.labels) if l == NOVEL]]).reshape(-1, 4)
+                for b in d.boxes:
+                    if b["label"] == NOVEL:
+                        found.append(b)
+                        if len(gt) and box_iou(torch.tensor([b["box"]], dtype=torch.float32), gt).max() >= 0.5:
+                            correct.append(b)
+            if not correct:
                 put(probe, KEYS.frame(ROBOT), frame(held_out[seq % len(held_out)], seq).encode(), "frame")
                 seq += 1
-            return bool(found)
+            return bool(correct)
 
         if not wait_until(detected, 40, 0.3):
-            # Known gap (see docs/detector.md): the committed base model is weak (base AP50 2.4),
-            # so the new class is not yet found on held-out photos. Everything above is asserted.
-            pytest.xfail("no detection of the new class on held-out images with the current base model")
+            # Known gap (docs/detector.md): the committed base model is weak (base AP50 7.3, novel
+            # AP50 0-1.5 after fine-tuning), so the new class is not yet found where it is on
+            # held-out photos. Everything above is asserted.
+            pytest.xfail(f"no {NOVEL} box on a {NOVEL} in {seq} held-out frames "
+                         f"({len(found)} {NOVEL} boxes elsewhere)")
     finally:
         robot.close()
         trainer.close()
