@@ -86,11 +86,16 @@ def write_markdown(results: dict, path: Path) -> None:
         lines += [f"| detector frames/s at {d['input_size']} px, 1 thread | {d['detector_fps_320_1thread']:.1f} | >= 8 |",
                   f"| last-layer fine-tuning it/s: cached box-head features / full forward passes | "
                   f"{d['finetune_it_per_s']:.0f} / {d['full_forward_it_per_s']:.1f} | |",
-                  f"| annotation -> robot-side detection of the new class, s (head on the robot) | "
-                  f"{d['annotation_to_detection_s']:.2f} ({d['annotation_to_robot_head_s']:.2f}) | <= 15 |",
+                  "| annotation -> robot-side box of the new class on one of its instances (IoU >= 0.5), s "
+                  f"(first box of it anywhere; head on the robot) | {_seconds(d['annotation_to_detection_s'])} "
+                  f"({_seconds(d.get('annotation_to_any_box_s'))}; {d['annotation_to_robot_head_s']:.2f}) | <= 15 |",
                   f"| head payload bytes (now / 20 classes) | {d['head_payload_bytes']} / "
                   f"{d['head_payload_bytes_20_classes']} | <= 1 MB |"]
     path.write_text("\n".join(lines) + "\n")
+
+
+def _seconds(v) -> str:
+    return "none in 60 s" if v is None else f"{v:.2f}"
 
 
 def main(cfg, out: str, quick: bool = False) -> int:

@@ -167,7 +167,7 @@ class Monitor:
 
         self.keys, self.robot = Keys(cfg["bus"]["prefix"]), robot
         self.frames: dict[int, tuple[float, int]] = {}  # seq -> (time, jpeg bytes)
-        self.detections: list[list] = []                 # [stamp, frame_seq, head_version, [informed labels]]
+        self.detections: list[list] = []  # [stamp, frame_seq, head_version, [informed labels], [[x1, y1, x2, y2, label]]]
         self.status: dict[str, dict] = {}                # service -> {"stamp", "counters", "seen"}
         self.trainer: dict | None = None
         self.heads: list[tuple[float, bytes]] = []       # (time received, HeadUpdate payload)
@@ -194,8 +194,10 @@ class Monitor:
                     self.frames.setdefault(f.seq, (t, len(f.jpeg)))
                 elif kind == "det":
                     d = decode(Detections, payload)
-                    labels = sorted({b["label"] for b in d.boxes if b["label"] in d.informed})
-                    self.detections.append([d.stamp, d.seq, d.head_version, labels])
+                    informed = [b for b in d.boxes if b["label"] in d.informed]
+                    labels = sorted({b["label"] for b in informed})
+                    self.detections.append([d.stamp, d.seq, d.head_version, labels,
+                                            [[*map(float, b["box"]), b["label"]] for b in informed]])
                 elif kind == "status":
                     s = decode(Status, payload)
                     self.status[s.service] = {"stamp": s.stamp, "counters": dict(s.counters), "seen": t}
@@ -396,6 +398,10 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
     record["detections"] = monitor.detections
     record["decisions"] = operator.records() if operator else []
     record["ground_truth"] = _mission_gt(replay, pass_len, frames)
+    # the interesting-class boxes of every frame that has one (frame pixels), to tell a detection
+    # on the object from one elsewhere
+    truth = replay_truth(replay)
+    record["frame_truth"] = {str(f): [[*map(float, b), c] for b, c in truth(f)] for f in range(frames) if truth(f)}
     from shared.mission_report import parse_scores_log
     log_path = run_dir / "scores.log"
     record["scores_log"] = parse_scores_log(log_path.read_text()) if log_path.exists() else []

@@ -75,7 +75,9 @@ def bench_finetune(model, images, steps: int = 200) -> tuple[float, float]:
 
 
 def bench_annotation_to_detection(timeout: float = 60.0) -> tuple[float, int, float]:
-    """Seconds from an annotation's put to the first robot detection of its class; head bytes; imprint head s."""
+    """Seconds from an annotation's put to the first robot box of its class on one of its instances
+    (IoU >= 0.5; NaN if none within ``timeout``), to its first box anywhere, and to the head on the
+    robot; and the head's bytes."""
     from shared.bus import Mailbox, open_session, put, subscribe
     from shared.config import load_config
     from shared.detector import load_checkpoint, read_bgr
@@ -120,16 +122,25 @@ def bench_annotation_to_detection(timeout: float = 60.0) -> tuple[float, int, fl
                          boxes, time.time())
         t0 = time.monotonic()
         put(probe, keys.annotation(), ann.encode(), "control")
-        latency, seq, t_head = float("nan"), 0, float("nan")
+        from torchvision.ops import box_iou
+
+        latency, any_box, seq, t_head = float("nan"), float("nan"), 0, float("nan")
         while time.monotonic() - t0 < timeout:
             if robot.head_version and np.isnan(t_head):
                 t_head = time.monotonic() - t0
-            got = False
             for _, p in dets.drain():
-                if any(b["label"] == novel for b in decode(Detections, p).boxes):
-                    got = True
-            if got:
-                latency = time.monotonic() - t0
+                d = decode(Detections, p)
+                src = frames[d.seq % len(frames)][1]
+                gt = torch.as_tensor(src.boxes[[j for j, l in enumerate(src.labels) if l == novel]]).reshape(-1, 4)
+                for b in d.boxes:
+                    if b["label"] != novel:
+                        continue
+                    if np.isnan(any_box):
+                        any_box = time.monotonic() - t0
+                    if np.isnan(latency) and len(gt) and \
+                            box_iou(torch.tensor([b["box"]], dtype=torch.float32), gt).max() >= 0.5:
+                        latency = time.monotonic() - t0
+            if not np.isnan(latency):
                 break
             jpg, src = frames[seq % len(frames)]
             put(probe, keys.frame("benchbot"), Frame("benchbot", seq, time.time(), jpg, src.width, src.height).encode(),
@@ -147,7 +158,7 @@ def bench_annotation_to_detection(timeout: float = 60.0) -> tuple[float, int, fl
         sub.undeclare()
         probe.close()
         router.close()
-    return latency, head_bytes, t_head
+    return latency, any_box, head_bytes, t_head
 
 
 def bench_detector(quick: bool = False) -> dict:
@@ -167,8 +178,10 @@ def bench_detector(quick: bool = False) -> dict:
         cached, full = bench_finetune(model, shots + held, 50 if quick else 200)
         out["finetune_it_per_s"] = round(cached, 1)
         out["full_forward_it_per_s"] = round(full, 2)
-        latency, head_bytes, t_head = bench_annotation_to_detection()
-        out["annotation_to_detection_s"] = round(latency, 2)
+        latency, any_box, head_bytes, t_head = bench_annotation_to_detection()
+        # None: no such box within the timeout (60 s)
+        out["annotation_to_detection_s"] = None if np.isnan(latency) else round(latency, 2)
+        out["annotation_to_any_box_s"] = None if np.isnan(any_box) else round(any_box, 2)
         out["annotation_to_robot_head_s"] = round(t_head, 2)
         out["head_payload_bytes"] = head_bytes
         p20 = CosineBoxPredictor(model.config.representation_size, [f"c{i}" for i in range(20)], novel_capacity=0)

@@ -143,24 +143,50 @@ def bandwidth(frames: int, frame_bytes: int, counters: Mapping, scenes_stored: i
 # ---------------------------------------------------------------------------------------------
 # Detector: annotation -> first robot-side detection
 # ---------------------------------------------------------------------------------------------
-def detection_delays(decisions: Sequence[Mapping], detections: Sequence[Sequence], novel: Iterable[str]) -> list[dict]:
-    """For every annotated box class of ``novel`` (each annotation that carried it), the first
-    robot-side detection of that class after the verdict was stored (``delay_s``; None if none).
+def _iou(a: Sequence[float], b: Sequence[float]) -> float:
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
 
-    ``detections`` rows: ``[stamp, frame_seq, head_version, [labels of human-informed classes]]``.
+
+def detection_delays(decisions: Sequence[Mapping], detections: Sequence[Sequence], novel: Iterable[str],
+                     frame_truth: Mapping[str, Sequence] | None = None) -> list[dict]:
+    """For every annotated box class of ``novel`` (each annotation that carried it), the first
+    robot-side detection of that class after the verdict was stored (``delay_s``; None if none),
+    and the first whose box lies on an instance of it (IoU >= 0.5 with a ground-truth box of that
+    frame: ``on_object_delay_s``; None if none, or if the record has no boxes).
+
+    ``detections`` rows: ``[stamp, frame_seq, head_version, [informed labels], [[x1, y1, x2, y2,
+    label], ...]]`` (older records lack the boxes); ``frame_truth``: ``{"frame_seq": [[x1, y1, x2,
+    y2, class], ...]}``.
     """
     novel = set(novel)
     dets = sorted(detections, key=lambda d: d[0])
+    judged = frame_truth is not None and all(len(x) > 4 for x in dets)
+
+    def on_object(x, label) -> bool:
+        gt = [g[:4] for g in frame_truth.get(str(x[1]), []) if g[4] == label]
+        return any(b[4] == label and _iou(b[:4], g) >= 0.5 for b in x[4] for g in gt)
+
     rows = []
     for d in decisions:
         if d.get("verdict") != "interesting":
             continue
         for label in sorted({b["label"] for b in d.get("boxes", [])} & novel):
-            hit = next((x for x in dets if x[0] > d["decided"] and label in x[3]), None)
+            after = [x for x in dets if x[0] > d["decided"] and label in x[3]]
+            hit = after[0] if after else None
+            right = next((x for x in after if on_object(x, label)), None) if judged else None
             rows.append({"class": label, "scene_id": d["scene_id"], "frame_seq": d["frame_seq"],
                          "annotated_at": d["decided"], "detected_at": hit[0] if hit else None,
                          "delay_s": (hit[0] - d["decided"]) if hit else None,
-                         "detected_frame": hit[1] if hit else None, "head_version": hit[2] if hit else None})
+                         "detected_frame": hit[1] if hit else None, "head_version": hit[2] if hit else None,
+                         "judged": judged,
+                         "on_object_delay_s": (right[0] - d["decided"]) if right else None,
+                         "on_object_frame": right[1] if right else None,
+                         "detections_after": len(after),
+                         "on_object_after": sum(on_object(x, label) for x in after) if judged else None})
     return rows
 
 
@@ -194,7 +220,8 @@ def analyse_run(run: Mapping, deltas: Sequence[float] = DEFAULT_DELTAS, random_d
                                    run.get("scenes_stored", 0), run.get("scene_bytes", 0), run.get("link")),
             "verdicts": verdicts,
             "ap": list(run.get("ap", [])),
-            "delays": detection_delays(decisions, run.get("detections", []), novel) if novel else [],
+            "delays": detection_delays(decisions, run.get("detections", []), novel, run.get("frame_truth"))
+            if novel else [],
             "notes": list(run.get("notes", []))}
 
 
@@ -254,16 +281,21 @@ def markdown_tables(results: Sequence[Mapping], deltas: Sequence[float] = DEFAUL
                          f"| {a['AP']:.1f} | {a['AP50']:.1f} | {pc} |")
     det = "\n".join(lines)
 
-    lines = ["| run | class | scene | annotated (frame) | first robot detection (frame) | delay (s) | head |",
-             "|---|---|---:|---:|---:|---:|---:|"]
+    lines = ["| run | class | scene | annotated (frame) | first robot detection (frame) | delay (s) | head "
+             "| first on an instance (frame) | delay (s) | frames with the class detected: on an instance / all |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         if not r["delays"]:
             why = "no novel-class annotation" if r["params"].get("detector", True) else "no detector in this run"
-            lines.append(f"| {r['name']} | – | | | | | ({why}) |")
+            lines.append(f"| {r['name']} | – | | | | | ({why}) | | | |")
         for d in r["delays"]:
+            judged = d.get("judged", False)
+            right = (d["on_object_frame"] if d["on_object_frame"] is not None else "none") if judged else "–"
+            share = f"{d['on_object_after']} / {d['detections_after']}" if judged else f"– / {d.get('detections_after', '–')}"
             lines.append(f"| {r['name']} | {d['class']} | {d['scene_id']} | {d['frame_seq']} "
                          f"| {d['detected_frame'] if d['detected_frame'] is not None else 'not detected'} "
-                         f"| {_f(d['delay_s'], 1)} | {d['head_version'] if d['head_version'] is not None else '–'} |")
+                         f"| {_f(d['delay_s'], 1)} | {d['head_version'] if d['head_version'] is not None else '–'} "
+                         f"| {right} | {_f(d.get('on_object_delay_s'), 1)} | {share} |")
     delays = "\n".join(lines)
     return {"responsivity": resp, "bandwidth": bw, "detector": det, "delays": delays}
 

@@ -101,6 +101,24 @@ def test_detection_delay_is_the_first_informed_detection_after_the_verdict():
     rows = detection_delays(decisions, detections, ["starfish", "puffin"])
     assert [(r["class"], r["delay_s"], r["detected_frame"], r["head_version"]) for r in rows] == [
         ("starfish", 3.0, 61, 1), ("puffin", None, None, None)]
+    assert not rows[0]["judged"] and rows[0]["on_object_delay_s"] is None  # no boxes: not judged
+
+
+def test_a_detection_on_the_object_is_told_from_one_elsewhere():
+    decisions = [{"verdict": "interesting", "boxes": [{"box": [0, 0, 5, 5], "label": "starfish"}],
+                  "decided": 10.0, "scene_id": 2, "frame_seq": 7}]
+    truth = {"61": [[100, 100, 140, 150, "starfish"]], "62": [[100, 100, 140, 150, "starfish"]],
+             "63": [[10, 10, 40, 40, "penguin"]]}
+    detections = [[11.0, 60, 1, ["starfish"], [[0, 0, 30, 30, "starfish"]]],        # no starfish on frame 60
+                  [12.0, 61, 1, ["starfish"], [[0, 0, 30, 30, "starfish"]]],        # a starfish, elsewhere
+                  [13.0, 62, 1, ["starfish"], [[102, 98, 141, 150, "starfish"]]],   # on it
+                  [14.0, 63, 1, ["starfish"], [[10, 10, 40, 40, "starfish"]]]]      # on a penguin
+    (row,) = detection_delays(decisions, detections, ["starfish"], truth)
+    assert (row["delay_s"], row["detected_frame"]) == (1.0, 60)
+    assert row["judged"] and (row["on_object_delay_s"], row["on_object_frame"]) == (3.0, 62)
+    assert (row["on_object_after"], row["detections_after"]) == (1, 4)
+    (none,) = detection_delays(decisions, detections[:2], ["starfish"], truth)
+    assert none["on_object_delay_s"] is None and none["on_object_after"] == 0
 
 
 # ---------------------------------------------------------------------------------------------
