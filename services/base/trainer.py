@@ -18,8 +18,8 @@ from pathlib import Path
 
 import zenoh
 
-from shared.config import ConfigError
 from shared.bus import Mailbox, RateMeter, declare_publisher, open_session, subscribe
+from shared.config import ConfigError
 from shared.detdata import load_split
 from shared.detector import last_layer, load_checkpoint, model_id, read_bgr
 from shared.fewshot import FineTuner, WeightedMixtureSampler, cache_image, imprint, k_shot_images
