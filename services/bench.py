@@ -79,6 +79,15 @@ def write_markdown(results: dict, path: Path) -> None:
     if "naive_read_ms" in n100:
         lines.append(f"| read at N=100: brute-force shifts / FFT re-transforming every cube / cached spectra ms | "
                      f"{n100['naive_read_ms']:.0f} / {n100['uncached_fft_read_ms']:.0f} / {n100['read_ms']:.1f} | |")
+    mi = results.get("mission")
+    if mi:
+        lines.append(f"| default mission ({mi['frames']} frames, {mi['interesting']} interesting): frames / JPEG bytes "
+                     f"the filter sends of all | {mi['send_ratio']:.3f} / {mi['bytes_ratio']:.3f} | |")
+        if "aucop" in mi:
+            a, r = mi["aucop"], mi["aucop_random"]
+            lines.append("| default mission AUC-OP delta 1 / 2 / 4: memory filter (random scores, mean of 20) | "
+                         + " / ".join(f"{a[k]:.3f}" for k in a) + " (" + " / ".join(f"{r[k]:.3f}" for k in a)
+                         + ") | |")
     d = results.get("detector", {})
     if "skipped" in d:
         lines.append(f"| detector | skipped: {d['skipped']} | |")
@@ -92,6 +101,45 @@ def write_markdown(results: dict, path: Path) -> None:
                   f"| head payload bytes (now / 20 classes) | {d['head_payload_bytes']} / "
                   f"{d['head_payload_bytes_20_classes']} | <= 1 MB |"]
     path.write_text("\n".join(lines) + "\n")
+
+
+def bench_mission(cfg, max_frames: int = 0) -> dict:
+    """The default mission offline: the filter's scores and selection over the whole replay.
+
+    Bandwidth as the paper's Table IV counts it: frames and JPEG bytes the filter would send of
+    all the camera's; AUC-OP (delta 1, 2, 4) against the replay's ground truth, beside the mean of
+    20 random score sequences. ``airint eval mission`` measures the same over the real link.
+    """
+    from services.cli import replay_from_config
+    from shared.aucop import DEFAULT_DELTAS, delta_key, online_precision_curves
+    from shared.interest import InterestScorer
+    from shared.mission_report import random_baseline
+    from shared.selection import make_selector
+
+    replay = replay_from_config(cfg)
+    f = cfg["filter"]
+    scorer = InterestScorer.from_config(cfg)
+    select = make_selector(f["threshold_mode"], f["threshold"], f["target_ratio"], f["ratio_window"], f["warmup_frames"])
+    scores, sent, frame_bytes, sent_bytes = [], 0, 0, 0
+    for i, fr in enumerate(replay):
+        if max_frames and i >= max_frames:
+            break
+        jpeg = len(cv2.imencode(".jpg", fr.image)[1])
+        s = scorer.score(fr.image).score
+        chosen = select(s)
+        scores.append(s)
+        frame_bytes += jpeg
+        sent += chosen
+        sent_bytes += jpeg if chosen else 0
+    n = len(scores)
+    gt = sorted(g for g in replay.interesting_frames() if g < n)
+    out = {"stream": replay.description, "frames": n, "interesting": len(gt), "sent": sent,
+           "send_ratio": sent / max(n, 1), "bytes_ratio": sent_bytes / max(frame_bytes, 1)}
+    if gt:
+        curves = online_precision_curves(np.asarray(scores, float), gt, DEFAULT_DELTAS, tol=1)
+        out["aucop"] = {delta_key(d): float(c.mean()) for d, c in zip(DEFAULT_DELTAS, curves)}
+        out["aucop_random"] = random_baseline(gt, n, DEFAULT_DELTAS)["mean"]
+    return out
 
 
 def _seconds(v) -> str:
@@ -115,6 +163,8 @@ def main(cfg, out: str, quick: bool = False) -> int:
     for row in mem.values():
         row["ratio_to_backbone"] = row["read_then_write_ms"] / backbone_ms
     results["memory"] = mem
+    print("bench: default mission (filter offline over the replay) ...", flush=True)
+    results["mission"] = bench_mission(cfg, max_frames=300 if quick else 0)
     print("bench: detector ...", flush=True)
     from shared.bench_detector import bench_detector
     results["detector"] = bench_detector(quick=quick)
