@@ -379,6 +379,47 @@ def plot_ap(results: Sequence[Mapping], path: Path) -> Path:
     return path
 
 
+def _mean_std(vals: Sequence[float]) -> str:
+    v = np.asarray([x for x in vals if x is not None], float)
+    if not len(v):
+        return "–"
+    return f"{v.mean():.3f}" + (f" ± {v.std():.3f}" if len(v) > 1 else "")
+
+
+def summary_over_seeds(results: Sequence[Mapping], deltas: Sequence[float] = DEFAULT_DELTAS) -> str:
+    """One row per setting (link, k, r, ...; every parameter but the seed): AUC-OP of the whole
+    mission and of its last pass, memory only vs fused vs random, and the bandwidth ratios,
+    as mean ± std over the seeds."""
+    keys = [delta_key(d) for d in deltas]
+    groups: dict = {}
+    for r in results:
+        p = {k: v for k, v in r["params"].items() if k != "seed"}
+        groups.setdefault(json.dumps(p, sort_keys=True, default=str), []).append(r)
+    d = " / ".join(f"δ={k}" for k in keys)
+    lines = [f"| link | k | r | seeds | part | memory only ({d}) | memory + detector | random | scenes / frames "
+             "| bytes sent / camera bytes | link bytes / camera bytes |",
+             "|---|---:|---:|---:|---|---|---|---|---:|---:|---:|"]
+    for rs in groups.values():
+        p = rs[0]["params"]
+        parts = ["whole"] + sorted({k for r in rs for k in r["responsivity"] if k.startswith("pass")})[-1:]
+        for part in parts:
+            resp = [r["responsivity"].get(part) for r in rs if r["responsivity"].get(part)]
+            if not resp:
+                continue
+
+            def col(name):
+                return " / ".join(_mean_std([x["aucop"][name][k] for x in resp if name in x["aucop"]]) for k in keys)
+
+            rnd = " / ".join(_mean_std([x["random"]["mean"][k] for x in resp]) for k in keys)
+            bw = [r["bandwidth"] for r in rs]
+            lines.append(f"| {p.get('link', '–')} | {p.get('k', '–')} | {p.get('ratio', '–')} | {len(rs)} | {part} "
+                         f"| {col('memory')} | {col('fused')} | {rnd} "
+                         f"| {_mean_std([b.get('scene_ratio') for b in bw]) if part == 'whole' else ''} "
+                         f"| {_mean_std([b.get('byte_ratio') for b in bw]) if part == 'whole' else ''} "
+                         f"| {_mean_std([b.get('link_byte_ratio') for b in bw]) if part == 'whole' else ''} |")
+    return "\n".join(lines)
+
+
 def write_report(out: str | Path, runs: Sequence[Mapping], deltas: Sequence[float] = DEFAULT_DELTAS,
                  header: str = "") -> dict:
     """Analyse every run and write ``tables.json``, ``*.md`` tables, PNGs and ``summary.md`` into ``out``."""
@@ -386,6 +427,7 @@ def write_report(out: str | Path, runs: Sequence[Mapping], deltas: Sequence[floa
     out.mkdir(parents=True, exist_ok=True)
     results = [analyse_run(r, deltas) for r in runs]
     tables = markdown_tables(results, deltas)
+    tables["over_seeds"] = summary_over_seeds(results, deltas)
     for name, text in tables.items():
         (out / f"{name}.md").write_text(text + "\n")
     (out / "tables.json").write_text(json.dumps(results, indent=1, default=float))
@@ -397,6 +439,9 @@ def write_report(out: str | Path, runs: Sequence[Mapping], deltas: Sequence[floa
         plots.append(plot_ap(results, out / "ap_over_time.png").name)
     notes = sorted({n for r in results for n in r["notes"]})
     summary = [f"# Mission evaluation\n", header.strip() + "\n" if header else "",
+               "## Over the seeds (mean ± std)\n",
+               "AUC-OP of the whole mission and of its last pass (which revisits every scene) and the bandwidth "
+               "ratios, per setting; the tables below give every run.\n", tables["over_seeds"] + "\n",
                "## Online responsivity: AUC-OP (Table III)\n",
                "Per-frame scores of the live filter (its `filter.scores_log`): *memory only* is the visual "
                "memory's score (with the operator's N feedback written in), *memory + detector* is the fused "

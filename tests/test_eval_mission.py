@@ -14,6 +14,7 @@ import pytest
 from services.operator_sim import FewShotBudget, OperatorSim, verdict_body
 from shared.aucop import online_precision_curves
 from shared.mission_report import (analyse_run, bandwidth, dense_scores, detection_delays, markdown_tables,
+                                   summary_over_seeds,
                                    mission_ground_truth, parse_scores_log, responsivity, write_report)
 from tests.procs import REPO
 
@@ -231,3 +232,19 @@ def test_condensed_ap_keeps_first_last_new_classes_and_changes():
             {"t": 2, "AP50": 10.2, "classes": ["a"]}, {"t": 3, "AP50": 12.0, "classes": ["a"]},
             {"t": 4, "AP50": 12.1, "classes": ["a"]}, {"t": 5, "AP50": 12.1, "classes": ["a"]}]
     assert [r["t"] for r in condensed_ap(rows)] == [0, 1, 3, 5]
+
+
+def test_summary_over_seeds_groups_runs_that_differ_only_in_the_seed():
+    def result(link, seed, mem, bw):
+        resp = {"aucop": {"memory": {"1": mem, "2": mem, "4": mem}, "fused": {"1": mem + 0.1, "2": mem, "4": mem}},
+                "random": {"mean": {"1": 0.3, "2": 0.5, "4": 0.75}}}
+        return {"params": {"link": link, "k": 1, "ratio": 3.0, "seed": seed},
+                "responsivity": {"whole": resp, "pass 1": resp, "pass 2": resp},
+                "bandwidth": {"scene_ratio": bw, "byte_ratio": bw, "link_byte_ratio": 2 * bw}}
+
+    text = summary_over_seeds([result("clean", 0, 0.2, 0.1), result("clean", 1, 0.4, 0.3), result("lossy", 0, 0.5, 0.2)])
+    rows = text.splitlines()[2:]
+    assert len(rows) == 4  # clean whole + last pass, lossy whole + last pass
+    assert rows[0].startswith("| clean | 1 | 3.0 | 2 | whole | 0.300 ± 0.100 / ")
+    assert "| 0.400 ± 0.100 / 0.300 ± 0.100" in rows[0] and rows[0].endswith("| 0.200 ± 0.100 | 0.200 ± 0.100 | 0.400 ± 0.200 |")
+    assert rows[1].split(" | ")[4] == "pass 2" and rows[2].startswith("| lossy | 1 | 3.0 | 1 | whole | 0.500 / ")
