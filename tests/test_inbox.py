@@ -237,3 +237,10 @@ def test_status_panel_from_the_store(store):
     assert not later.inbox.up and later.robots[0].link == "unknown" and not later.robots[0].online
     store.record_status("base", "trainer", now, 9.0, {"state": "training", "iteration": 7}, received=now)
     assert build_status(store.robot_state(), now, True).trainer.counters == {"state": "training", "iteration": 7}
+    # N verdicts count as unacked until the robot's filter acknowledges them
+    assert r1.verdicts_unacked == 0
+    sid = store.scenes("pending", "robot1")[1][0].id
+    store.decide(sid, "uninteresting", verdict_id="v1")
+    assert build_status(store.robot_state(), now, True).robots[0].verdicts_unacked == 1
+    store.ack_feedback("robot1", 1)
+    assert build_status(store.robot_state(), now, True).robots[0].verdicts_unacked == 0

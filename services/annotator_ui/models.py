@@ -206,6 +206,7 @@ class RobotState(BaseModel):
     last_seen_s: float | None = Field(description="seconds since its last scene or status")
     pending: int = Field(description="its scenes waiting for a verdict at the base")
     outbox: int | None = Field(description="scenes waiting in its outbox (from its filter's status)")
+    verdicts_unacked: int = Field(0, description="its N verdicts its filter has not acknowledged yet (re-sent until it does)")
     model_version: float | None = Field(description="its detector head version (from its status), if any")
     fps: dict[str, float] = Field(description="rate per service, from their status")
 
@@ -277,6 +278,7 @@ def build_status(state: dict, now: float, bus_connected: bool, stale_after_s: fl
             robot=name, online=online, services=[ServiceState(name=k, alive=v) for k, v in sorted(services.items())],
             link=link_state(online, age, inbox_up, stale_after_s), last_seen_s=None if age is None else round(age, 1),
             pending=pending.get(name, 0), outbox=int(outbox) if isinstance(outbox, (int, float)) else None,
+            verdicts_unacked=state.get("unacked_feedback", {}).get(name, 0),
             model_version=max(versions) if versions else None,
             fps={svc: round(s["fps"], 2) for svc, s in sorted(st.items())}))
     trainers = sorted((s for s in state["status"] if s["service"] == "trainer"), key=lambda s: s["received"])

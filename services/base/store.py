@@ -613,6 +613,9 @@ class Store:
                 "services": [{**dict(r), "counters": json.loads(r["counters"])}
                              for r in q("SELECT * FROM services ORDER BY name")],
                 "pending": self.pending_counts(),
+                "unacked_feedback": {r[0]: int(r[1]) for r in q(
+                    "SELECT f.robot, COUNT(*) FROM feedback f LEFT JOIN feedback_acks a ON a.robot = f.robot "
+                    "WHERE f.fseq > COALESCE(a.acked, 0) GROUP BY f.robot")},
             }
 
     # -- live view -------------------------------------------------------------------------

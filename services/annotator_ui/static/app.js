@@ -406,6 +406,7 @@ function renderStatus(st) {
       h("dt", {text: "last heard"}), h("dd", {text: ago(r.last_seen_s)}),
       h("dt", {text: "pending here"}), h("dd", {text: String(r.pending)}),
       h("dt", {text: "outbox"}), h("dd", {text: r.outbox === null ? "—" : `${r.outbox} unacked`}),
+      h("dt", {text: "verdicts"}), h("dd", {text: r.verdicts_unacked ? `${r.verdicts_unacked} not yet applied` : "all applied"}),
       h("dt", {text: "model"}), h("dd", {text: r.model_version === null ? "no detector head yet" : `head v${r.model_version}`}),
       h("dt", {text: "radio link"}), h("dd", {class: "robot-link", "data-robot": r.robot})))));
   if (!st.robots.length) el.robots.replaceChildren(h("p", {class: "muted", text: "No robot seen yet."}));
