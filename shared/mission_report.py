@@ -401,7 +401,8 @@ def summary_over_seeds(results: Sequence[Mapping], deltas: Sequence[float] = DEF
              "|---|---:|---:|---:|---|---|---|---|---:|---:|---:|"]
     for rs in groups.values():
         p = rs[0]["params"]
-        parts = ["whole"] + sorted({k for r in rs for k in r["responsivity"] if k.startswith("pass")})[-1:]
+        passes = {k for r in rs for k in r["responsivity"] if k.startswith("pass ")}
+        parts = ["whole"] + sorted(passes, key=lambda k: int(k.split()[1]))[-1:]
         for part in parts:
             resp = [r["responsivity"].get(part) for r in rs if r["responsivity"].get(part)]
             if not resp:
