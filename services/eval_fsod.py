@@ -218,12 +218,12 @@ def format_table(summary: dict, base_before: dict, novel) -> str:
     def pct(v):
         return "–" if np.isnan(v[0]) else f"{100 * v[0]:.0f} %"
 
-    lines = ["| shots | method | novel AP50 | novel AP | base AP after | " + " | ".join(f"{c} AP50" for c in novel)
+    lines = ["| shots | method | seeds | novel AP50 | novel AP | base AP after | " + " | ".join(f"{c} AP50" for c in novel)
              + " | images hit | false alarms |",
-             "|---|---|---|---|---|" + "---|" * len(novel) + "---|---|"]
+             "|---|---|---:|---|---|---|" + "---|" * len(novel) + "---|---|"]
     for s in summary.values():
         pc = " | ".join(f"{s['per_class'][c]['AP50']:.1f}" for c in novel)
-        lines.append(f"| {s['shots']} | {s['method']} | {s['novel_AP50'][0]:.1f} ± {s['novel_AP50'][1]:.1f} | "
+        lines.append(f"| {s['shots']} | {s['method']} | {s['seeds']} | {s['novel_AP50'][0]:.1f} ± {s['novel_AP50'][1]:.1f} | "
                      f"{s['novel_AP'][0]:.1f} ± {s['novel_AP'][1]:.1f} | {s['base_AP_after'][0]:.1f} | {pc} | "
                      f"{pct(s.get('hit_rate', [np.nan]))} | {pct(s.get('false_alarm_rate', [np.nan]))} |")
     lines.append(f"\nbase AP before fine-tuning: {base_before['AP']:.1f} (AP50 {base_before['AP50']:.1f}). "

@@ -38,7 +38,7 @@ def test_runs_resume_and_merge(tmp_path, capsys):
     air = first["summary"]["1shot/air-r3"]
     assert air["curve_t"] == [1.5, 3.0] and air["iterations"] > 0 and air["seeds"] == 1
     assert first["clock"] == "cpu" and first["fixed"] == "base" and first["imprint"] == "centred"
-    assert "| 1 | air-r3 |" in first["table"] and "base AP before fine-tuning" in first["table"]
+    assert "| 1 | air-r3 | 1 |" in first["table"] and "base AP before fine-tuning" in first["table"]
     op = first["runs"][0]["final"]["operating"]
     assert op["thresh"] == 0.5 and set(op["per_class"]) == {"puffin", "starfish", "stingray"}
     assert all(v["images"] + v["others"] == 4 for v in op["per_class"].values())
