@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torchvision.ops import box_iou
 
+from shared.boxes import on_instance, truth_of
 from shared.detdata import ProgressBar, build_eval_cache, coco_ap, load_split, predict_from_cache
 from shared.detector import last_layer, load_checkpoint, model_id, read_bgr
 from shared.fewshot import FineTuner, TFASampler, WeightedMixtureSampler, cache_image, imprint, k_shot_images
@@ -103,12 +103,10 @@ def operating_point(images, dets, slot_names, classes, thresh: float) -> dict:
         for im, d in zip(images, dets):
             named = torch.tensor([slot_names[int(l)] == c for l in d["labels"]], dtype=torch.bool).reshape(-1)
             mine = named & (d["scores"] >= thresh)
-            gt = [j for j, l in enumerate(im.labels) if l == c]
+            gt = truth_of(im.boxes.tolist(), im.labels, c)
             if gt:
                 n_pos += 1
-                if mine.any():
-                    g = torch.as_tensor(im.boxes[gt], dtype=torch.float32)
-                    hit += bool((box_iou(d["boxes"][mine], g) >= 0.5).any())
+                hit += any(on_instance(b, gt) for b in d["boxes"][mine].tolist())
             else:
                 n_neg += 1
                 false_alarm += bool(mine.any())

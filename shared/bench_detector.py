@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from shared.boxes import on_instance, truth_of
 from shared.paths import REPO_ROOT, aquarium_dir
 
 CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
@@ -122,8 +123,6 @@ def bench_annotation_to_detection(timeout: float = 60.0) -> tuple[float, int, fl
                          boxes, time.time())
         t0 = time.monotonic()
         put(probe, keys.annotation(), ann.encode(), "control")
-        from torchvision.ops import box_iou
-
         latency, any_box, seq, t_head = float("nan"), float("nan"), 0, float("nan")
         while time.monotonic() - t0 < timeout:
             if robot.head_version and np.isnan(t_head):
@@ -131,14 +130,13 @@ def bench_annotation_to_detection(timeout: float = 60.0) -> tuple[float, int, fl
             for _, p in dets.drain():
                 d = decode(Detections, p)
                 src = frames[d.seq % len(frames)][1]
-                gt = torch.as_tensor(src.boxes[[j for j, l in enumerate(src.labels) if l == novel]]).reshape(-1, 4)
+                gt = truth_of(src.boxes.tolist(), src.labels, novel)
                 for b in d.boxes:
                     if b["label"] != novel:
                         continue
                     if np.isnan(any_box):
                         any_box = time.monotonic() - t0
-                    if np.isnan(latency) and len(gt) and \
-                            box_iou(torch.tensor([b["box"]], dtype=torch.float32), gt).max() >= 0.5:
+                    if np.isnan(latency) and on_instance(b["box"], gt):
                         latency = time.monotonic() - t0
             if not np.isnan(latency):
                 break

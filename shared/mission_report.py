@@ -27,6 +27,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from shared.aucop import DEFAULT_DELTAS, delta_key, online_precision_curves
+from shared.boxes import on_instance
 
 __all__ = ["parse_scores_log", "dense_scores", "mission_ground_truth", "responsivity", "random_baseline",
            "bandwidth", "detection_delays", "analyse_run", "markdown_tables", "write_report"]
@@ -143,14 +144,6 @@ def bandwidth(frames: int, frame_bytes: int, counters: Mapping, scenes_stored: i
 # ---------------------------------------------------------------------------------------------
 # Detector: annotation -> first robot-side detection
 # ---------------------------------------------------------------------------------------------
-def _iou(a: Sequence[float], b: Sequence[float]) -> float:
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = iw * ih
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def detection_delays(decisions: Sequence[Mapping], detections: Sequence[Sequence], novel: Iterable[str],
                      frame_truth: Mapping[str, Sequence] | None = None) -> list[dict]:
     """For every annotated box class of ``novel`` (each annotation that carried it), the first
@@ -168,7 +161,7 @@ def detection_delays(decisions: Sequence[Mapping], detections: Sequence[Sequence
 
     def on_object(x, label) -> bool:
         gt = [g[:4] for g in frame_truth.get(str(x[1]), []) if g[4] == label]
-        return any(b[4] == label and _iou(b[:4], g) >= 0.5 for b in x[4] for g in gt)
+        return any(b[4] == label and on_instance(b[:4], gt) for b in x[4])
 
     rows = []
     for d in decisions:

@@ -17,8 +17,8 @@ import msgpack
 import numpy as np
 import pytest
 import torch
-from torchvision.ops import box_iou
 
+from shared.boxes import on_instance, truth_of
 from shared.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
 from shared.detdata import load_split
@@ -137,11 +137,11 @@ def test_annotation_to_robot_detection_with_restarts(router, images, tmp_path):
             for _, p in dets.drain():
                 d = decode(Detections, p)
                 im = held_out[d.seq % len(held_out)]
-                gt = torch.as_tensor(im.boxes[[j for j, l in enumerate(im.labels) if l == NOVEL]]).reshape(-1, 4)
+                gt = truth_of(im.boxes.tolist(), im.labels, NOVEL)
                 for b in d.boxes:
                     if b["label"] == NOVEL:
                         found.append(b)
-                        if len(gt) and box_iou(torch.tensor([b["box"]], dtype=torch.float32), gt).max() >= 0.5:
+                        if on_instance(b["box"], gt):
                             correct.append(b)
             if not correct:
                 put(probe, KEYS.frame(ROBOT), frame(held_out[seq % len(held_out)], seq).encode(), "frame")
