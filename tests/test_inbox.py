@@ -84,6 +84,15 @@ def test_a_resent_scene_is_stored_once_and_acked_again(store):
     assert len(list((store.root / "images" / "robot1").iterdir())) == 1
 
 
+def test_another_scene_under_a_used_number_is_counted_not_taken_for_a_resend(store):
+    inbox = Inbox(store, KEYS)
+    inbox.on_scene(scene_key("robot1", 5), make_scene("robot1", 5, stamp=1000.0).encode())
+    inbox.on_scene(scene_key("robot1", 5), make_scene("robot1", 5, stamp=1000.0).encode())   # a re-send
+    assert inbox.counters()["seq_conflicts"] == 0
+    inbox.on_scene(scene_key("robot1", 5), make_scene("robot1", 5, stamp=2000.0).encode())   # a wiped robot
+    assert inbox.counters()["seq_conflicts"] == 1
+
+
 def test_same_seq_of_two_robots_are_two_scenes(store):
     inbox = Inbox(store, KEYS)
     inbox.on_scene(scene_key("robot1", 1), make_scene("robot1", 1).encode())

@@ -1,4 +1,6 @@
 """The durable outbox: bounds, eviction order, send order, re-send, restart, verdict store."""
+import time
+
 import torch
 
 from services.robot.outbox import Outbox, PendingScene
@@ -56,19 +58,35 @@ def test_resends_after_missed_ack(tmp_path):
 
 def test_survives_restart(tmp_path):
     path = tmp_path / "o.sqlite"
-    ob = Outbox(path)
+    ob = Outbox(path, first_seq=0)
     seqs = [ob.next_seq() for _ in range(3)]
     for seq, s in zip(seqs, [0.3, 0.6, 0.9]):
         ob.add(scene(seq, s))
     ob.keep_features(seqs[0], torch.ones(4, 2, 2))
     ob.record_feedback("fb-1", seqs[0])
     ob.close()
-    ob = Outbox(path)
+    ob = Outbox(path, first_seq=0)                 # first_seq only applies to a fresh outbox
     assert ob.seqs() == [2, 1, 0]
     assert ob.next_seq() == 3                      # scene ids never repeat
     assert torch.equal(ob.features(seqs[0]), torch.ones(4, 2, 2))
     assert ob.feedback_applied("fb-1") and not ob.feedback_applied("fb-2")
     assert ob.due()[0].jpeg.startswith(b"\xff\xd8")
+
+
+def test_a_wiped_robot_numbers_its_scenes_above_its_earlier_life(tmp_path):
+    # The base de-duplicates by (robot, seq): a robot whose data dir was lost must not count from 0
+    # again, or its new scenes would be acked as re-sends of old ones and dropped.
+    old = Outbox(tmp_path / "a" / "o.sqlite")
+    before = []
+    for _ in range(3):  # at a robot's pace (the ids stay apart at under 1000 scenes a second)
+        before.append(old.next_seq())
+        time.sleep(0.01)
+    old.close()
+    (tmp_path / "a" / "o.sqlite").unlink()
+    fresh = Outbox(tmp_path / "a" / "o.sqlite")
+    after = fresh.next_seq()
+    assert before == list(range(before[0], before[0] + 3))
+    assert after > before[-1]
 
 
 def test_feature_store_is_bounded(tmp_path):

@@ -79,7 +79,7 @@ class Inbox:
     def __init__(self, store: Store, keys: Keys):
         self.store, self.keys = store, keys
         self.bad = Rejections(log)
-        self.stored = self.duplicates = self.acks = self.store_errors = 0
+        self.stored = self.duplicates = self.acks = self.store_errors = self.seq_conflicts = 0
 
     def on_scene(self, key: str, payload: bytes) -> SceneAck | None:
         """Store the scene; returns the ack to publish once it is durable (None: not stored)."""
@@ -101,6 +101,14 @@ class Inbox:
         else:
             self.duplicates += 1
             log.debug("scene %s/%d again (#%d): acked again", scene.robot, scene.seq, scene_id)
+            stored = self.store.scene(scene_id)
+            if stored is not None and stored.origin == "robot" and abs(stored.stamp - scene.stamp) > 1e-3:
+                # Not a re-send: another scene under a used number. A fresh outbox numbers from the
+                # clock in ms (services/robot/outbox.py), so only a robot whose clock went back gets here.
+                self.seq_conflicts += 1
+                log.error("scene %s/%d: the robot re-used this number for another scene (taken %.3f, the stored "
+                          "one %.3f): its data dir was lost and its clock is behind; this scene is not kept",
+                          scene.robot, scene.seq, scene.stamp, stored.stamp)
         self.acks += 1
         return SceneAck(scene.robot, scene.seq)
 
@@ -158,7 +166,7 @@ class Inbox:
 
     def counters(self) -> dict:
         return {"scenes_stored": self.stored, "scenes_again": self.duplicates, "acks": self.acks,
-                "store_errors": self.store_errors, "bad_messages": self.bad.total,
+                "store_errors": self.store_errors, "seq_conflicts": self.seq_conflicts, "bad_messages": self.bad.total,
                 **{f"bad_{k}": v for k, v in self.bad.counts.items()}}
 
 

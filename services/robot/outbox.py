@@ -66,7 +66,8 @@ class PendingScene:
 
 class Outbox:
     def __init__(self, path: str | Path, max_count: int = 200, max_bytes: int = 50_000_000,
-                 in_flight: int = 4, resend_timeout_s: float = 5.0, feature_store: int = 200):
+                 in_flight: int = 4, resend_timeout_s: float = 5.0, feature_store: int = 200,
+                 first_seq: int | None = None):
         if max_count < 1 or max_bytes < 1 or in_flight < 1 or resend_timeout_s <= 0:
             raise ValueError("outbox limits must be positive")
         self.max_count, self.max_bytes = int(max_count), int(max_bytes)
@@ -77,6 +78,11 @@ class Outbox:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable across process crashes
         self.db.executescript(SCHEMA)
+        # A fresh outbox (a new robot, or one whose data dir was wiped) numbers its scenes from the
+        # Unix time in ms: the base de-duplicates by (robot, seq), so a wiped robot counting from 0
+        # again would have its new scenes acked as re-sends of old ones and dropped.
+        start = int(time.time() * 1000) if first_seq is None else int(first_seq)
+        self.db.execute("INSERT OR IGNORE INTO counters VALUES ('next_seq', ?)", (start,))
 
     def close(self) -> None:
         self.db.close()
