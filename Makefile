@@ -16,6 +16,9 @@ bench: setup
 clean:
 	rm -rf var test-artifacts .pytest_cache
 
-# Retrain the committed base detector (models/base/aquarium-mnv2.pt + MODEL_CARD.md); ~30 min on 2 CPU threads.
+# Retrain the committed base detector (models/base/aquarium-mnv2.pt + MODEL_CARD.md) in two stages:
+# heads on frozen ImageNet features (~13 min on 2 CPU threads), then the last MobileNetV2 stage
+# with them (~21 min). The first stage's checkpoint stays in var/.
 base-model: setup
-	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --iters 2400 --batch 4 --optimizer adamw --lr 0.001 --reduce pca --threads 2
+	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --iters 2400 --batch 4 --optimizer adamw --lr 0.001 --reduce pca --threads 2 --out var/base-stage1.pt --card var/base-stage1.md
+	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --init var/base-stage1.pt --tune-from 14 --schedule cosine --iters 1500 --batch 4 --lr 0.0001 --threads 2

@@ -25,6 +25,13 @@ def add_train_base_arguments(p: argparse.ArgumentParser) -> None:
                    help="the 1x1 reduction: a fixed whitened PCA of the ImageNet features, or learned")
     p.add_argument("--joint", action="store_true",
                    help="--reduce learned: also backpropagate the box head's loss into it (about 2.7x slower on CPU)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="second stage: start from this trained base model (its reduction stays fixed)")
+    p.add_argument("--tune-from", type=int, default=0, metavar="BLOCK",
+                   help="with --init: also train the MobileNetV2 blocks from BLOCK on (14 = the last stage); "
+                        "their weights go into the checkpoint. 0 = the ImageNet features stay frozen")
+    p.add_argument("--schedule", choices=("step", "cosine"), default="step",
+                   help="lr schedule: warm-up then x0.1 at 70 %% and 90 %% (step), or a short warm-up and a cosine decay")
     p.add_argument("--input-size", type=int, default=320, help="square input size in pixels")
     p.add_argument("--novel-capacity", type=int, default=10, help="unused slots of the last layer for novel classes (it grows beyond)")
     p.add_argument("--max-images", type=int, default=0, help="0 = all (smoke runs: a few)")

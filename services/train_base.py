@@ -1,9 +1,15 @@
 """``airint train-base``: train the base detector (TFA stage 1) on the base classes of a data set.
 
-The ImageNet MobileNetV2 features are frozen, so each training image's feature cube (and that of
-its mirror image) is computed once and cached; every iteration then trains only the 1x1
-reduction, the RPN, the box head and the cosine last layer on the cached cubes. Boxes of classes
-that are not base classes are removed; their images stay, as background.
+Two stages, each on cached features (the CPU cannot afford whole forward passes per iteration):
+
+1. The ImageNet MobileNetV2 features are frozen, so each training image's feature cube (and that
+   of its mirror image) is computed once; every iteration trains the RPN, the box head and the
+   cosine last layer on the cached cubes (the 1x1 reduction is a fixed PCA, or learned).
+2. ``--init STAGE1.pt --tune-from 14``: the input of block 14 is cached instead, and the last
+   MobileNetV2 stage (blocks 14-18) trains with the heads, starting from stage 1's model. Those
+   blocks then go into the checkpoint. Base AP50 7.3 -> 12.0 (docs/detector.md).
+
+Boxes of classes that are not base classes are removed; their images stay, as background.
 """
 from __future__ import annotations
 
@@ -23,8 +29,8 @@ import torch
 
 from shared.detdata import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
                             predict_from_cache, transformed_input)
-from shared.detector import (DetectorConfig, build_detector, last_layer, model_id, read_bgr, save_checkpoint,
-                             set_pca_reduction)
+from shared.detector import (DetectorConfig, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
+                             save_checkpoint, set_pca_reduction, stored_key)
 from services.detector_args import add_train_base_arguments as add_arguments  # noqa: F401 (main)
 from shared.paths import aquarium_dir
 
@@ -32,8 +38,12 @@ log = logging.getLogger("airint.train_base")
 
 
 
-def build_feature_cache(model, images, flip: bool = True, log_file=None):
-    """Per (image, flip): the frozen ImageNet cube (fp16) and its boxes in transformed pixels."""
+def build_feature_cache(model, images, flip: bool = True, log_file=None, upto: int | None = None):
+    """Per (image, flip): the frozen ImageNet cube (fp16) and its boxes in transformed pixels.
+
+    ``upto``: cache the input of block ``upto`` instead (the blocks from it on are tuned), and the
+    skip tap's output if the tap lies before it.
+    """
     entries = []
     bar = ProgressBar(len(images) * (2 if flip else 1), "feature cache", log=log_file)
     for im in images:
@@ -41,17 +51,40 @@ def build_feature_cache(model, images, flip: bool = True, log_file=None):
         for fl in ((False, True) if flip else (False,)):
             x, boxes, _ = transformed_input(model, bgr, im.boxes, flip=fl)
             with torch.inference_mode():
-                cube = model.backbone.features(x)[0].to(torch.float16)
+                if upto:
+                    cube, mid = run_blocks(model.backbone.features, x, 0, upto)
+                    cube = (cube[0].to(torch.float16), None if mid is None else mid[0].to(torch.float16))
+                else:
+                    cube = model.backbone.features(x)[0].to(torch.float16)
             entries.append((cube, boxes.clone(), list(im.labels)))
             bar.update()
     bar.close()
     return entries
 
 
+def run_blocks(features, x: torch.Tensor, start: int, stop: int, mid: torch.Tensor | None = None):
+    """Blocks ``start..stop-1`` of the (skip-tapped) MobileNetV2 features: ``(output, tap's output)``."""
+    tap = getattr(features, "tap", None)
+    for i in range(start, stop):
+        if i == tap:
+            mid = x
+        x = features[i](x)
+    return x, mid
+
+
+def tuned_features(model, batch: list) -> torch.Tensor:
+    """The feature map of cached block inputs through the blocks being tuned (with the skip join)."""
+    f = model.backbone.features
+    x = torch.stack([c[0] for c in batch]).float()
+    mid = torch.stack([c[1] for c in batch]).float() if batch[0][1] is not None else None
+    x, mid = run_blocks(f, x, model.tuned_from, len(f), mid)
+    return torch.cat([mid, x], 1) if getattr(f, "tap", None) is not None else x
+
+
 def round_to_stored_precision(model, dtype=torch.float16) -> None:
     with torch.no_grad():
         for k, v in model.state_dict().items():
-            if v.is_floating_point() and not k.startswith("backbone.features."):
+            if v.is_floating_point() and stored_key(model, k):
                 v.copy_(v.to(dtype).to(v.dtype))
 
 
@@ -66,16 +99,37 @@ def train(args) -> dict:
     train_imgs, all_names = load_split(dataset, args.train_splits.split(","), keep=base)
     if args.max_images:
         train_imgs = train_imgs[: args.max_images]
-    cfg = DetectorConfig(input_size=args.input_size)
-    model = build_detector(base, args.novel_capacity, cfg, "local")
-    for p in model.backbone.features.parameters():
+    if args.tune_from and not args.init:
+        raise SystemExit("--tune-from is a second stage: give the first stage's checkpoint with --init")
+    if args.init:
+        # Second stage: start from a trained base model; its 1x1 reduction stays as it is.
+        model = load_checkpoint(args.init)
+        cfg = model.config
+        if last_layer(model).class_names != base:
+            raise SystemExit(f"--init {args.init} has the base classes {last_layer(model).class_names}, not {base}")
+    else:
+        cfg = DetectorConfig(input_size=args.input_size)
+        model = build_detector(base, args.novel_capacity, cfg, "local")
+    features = model.backbone.features
+    n_blocks = len(features)
+    if args.tune_from and not 1 <= args.tune_from < n_blocks:
+        raise SystemExit(f"--tune-from must be in 1..{n_blocks - 1}")
+    model.tuned_from = args.tune_from or getattr(model, "tuned_from", 0)
+    for p in model.parameters() if args.init else features.parameters():
         p.requires_grad_(False)
-    model.backbone.features.eval()
+    if args.init:
+        for m in (model.rpn, model.roi_heads):
+            for p in m.parameters():
+                p.requires_grad_(True)
+    for i in range(args.tune_from or n_blocks, n_blocks):
+        for p in features[i].parameters():
+            p.requires_grad_(True)
+    features.eval()  # BatchNorm keeps the ImageNet statistics (batches of a few images)
     t0 = time.monotonic()
-    cache = build_feature_cache(model, train_imgs, log_file=log_file)
+    cache = build_feature_cache(model, train_imgs, log_file=log_file, upto=args.tune_from or None)
     t_cache = time.monotonic() - t0
     pca_kept = None
-    if args.reduce == "pca":
+    if args.reduce == "pca" and not args.init:  # a second stage keeps the first stage's reduction
         pca_kept = set_pca_reduction(model.backbone.reduce, [c[0] for c in cache])
         for p in model.backbone.reduce.parameters():
             p.requires_grad_(False)
@@ -94,13 +148,16 @@ def train(args) -> dict:
     steps = (int(args.iters * 0.7), int(args.iters * 0.9))
 
     def lr_at(it):
+        if args.schedule == "cosine":  # the second stage: a short warm-up, then a cosine decay
+            w = min(50, max(1, args.iters // 10))
+            return args.lr * ((it + 1) / w if it < w else 0.5 * (1 + math.cos(math.pi * it / args.iters)))
         f = 0.1 ** sum(it >= s for s in steps)
         if it < warm:
             f *= 0.001 + (1 - 0.001) * it / warm
         return args.lr * f
 
     model.train()
-    model.backbone.features.eval()
+    features.eval()
     S = cfg.input_size
     bar = ProgressBar(args.iters, "train-base", log=log_file)
     order: list[int] = []
@@ -112,7 +169,10 @@ def train(args) -> dict:
         if len(order) < args.batch:
             order += random.sample(range(len(cache)), len(cache))
         idx, order = order[: args.batch], order[args.batch:]
-        cubes = torch.stack([cache[i][0] for i in idx]).float()
+        if args.tune_from:
+            cubes = tuned_features(model, [cache[i][0] for i in idx])
+        else:
+            cubes = torch.stack([cache[i][0] for i in idx]).float()
         targets = [{"boxes": cache[i][1], "labels": torch.tensor([slot[l] for l in cache[i][2]], dtype=torch.int64)}
                    for i in idx]
         fm = {"0": model.backbone.reduce(cubes)}
@@ -121,7 +181,8 @@ def train(args) -> dict:
         # A learned reduction: the box head reads a detached map unless --joint, since RoIAlign's
         # backward is single-threaded on the CPU (56 % of an iteration). With --reduce pca nothing
         # below RoIAlign trains, so there is no such backward either way.
-        box_fm = fm if args.joint else {"0": fm["0"].detach()}
+        # With tuned blocks the box head's loss trains them too (that backward is the price).
+        box_fm = fm if args.joint or args.tune_from else {"0": fm["0"].detach()}
         _, det_losses = model.roi_heads(box_fm, proposals, il.image_sizes, targets)
         losses = {**rpn_losses, **det_losses}
         loss = sum(losses.values())
@@ -130,7 +191,7 @@ def train(args) -> dict:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        ema = float(loss) if ema is None else 0.95 * ema + 0.05 * float(loss)
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
         bar.update(postfix=f"loss {ema:.3f} lr {lr_at(it):.4f}")
     bar.close()
     t_train = time.monotonic() - t1
@@ -142,7 +203,14 @@ def train(args) -> dict:
               "lr": args.lr, "optimizer": args.optimizer,
               "joint": bool(args.joint), "reduce": args.reduce,
               "pca_variance_kept": None if pca_kept is None else round(pca_kept, 3), "input_size": S, "seed": args.seed, "threads": args.threads,
-              "cache_seconds": round(t_cache, 1), "train_seconds": round(t_train, 1), "final_loss": ema}
+              "cache_seconds": round(t_cache, 1), "train_seconds": round(t_train, 1), "final_loss": ema,
+              "schedule": args.schedule, "tune_from": args.tune_from}
+    if args.init:
+        # the first stage's record, so the card and the checkpoint describe the whole recipe
+        result["stage1"] = {k: v for k, v in getattr(model, "meta", {}).items() if k != "stage1"}
+        result["stage1"]["sha256"] = hashlib.sha256(Path(args.init).read_bytes()).hexdigest()
+        result["reduce"] = result["stage1"].get("reduce", args.reduce)
+        result["pca_variance_kept"] = result["stage1"].get("pca_variance_kept")
     if not args.no_eval:
         eval_imgs, _ = load_split(dataset, args.eval_splits.split(","), keep=base)
         if args.max_images:
@@ -163,16 +231,50 @@ def train(args) -> dict:
     return result
 
 
-def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
-    ap = r.get("base_ap", {})
+def stage_command(r: dict) -> str:
+    if r.get("tune_from"):
+        return (f"airint train-base --init STAGE1.pt --tune-from {r['tune_from']} --schedule {r['schedule']} "
+                f"--iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']} --threads {r['threads']}")
+    return (f"airint train-base --iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']} "
+            f"--reduce {r['reduce']}{' --joint' if r.get('joint') else ''} --threads {r['threads']}")
+
+
+def frozen_stage_text(r: dict) -> str:
     opt_text = "AdamW (adamw)" if r["optimizer"] == "adamw" else "SGD (sgd) momentum 0.9"
     if r["reduce"] == "pca":
         grad_text = (f"the 1x1 reduction is a fixed whitened PCA of the ImageNet features of the training photos "
                      f"({100 * r['pca_variance_kept']:.0f} % of their variance; 128 components and their negatives)")
-    elif r["joint"]:
+    elif r.get("joint"):
         grad_text = "the box head's loss also trains the 1x1 reduction"
     else:
         grad_text = "the 1x1 reduction learns from the RPN's loss only (the box head reads it detached)"
+    return (f"{r['iters']} iterations, batch {r['batch']} images, {opt_text}, weight decay 1e-4,\n"
+            f"  lr {r['lr']} (linear warm-up, x0.1 at 70 % and 90 %), horizontal-flip augmentation; {grad_text}; ImageNet\n"
+            f"  features frozen and cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s).\n"
+            f"  Seed {r['seed']}.")
+
+
+def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
+    ap = r.get("base_ap", {})
+    s1 = r.get("stage1")
+    if s1:
+        ap1 = s1.get("base_ap", {})
+        schedule_text = (
+            f"two stages.\n  1. Frozen ImageNet features (`{stage_command(s1)}`, sha256 of its output\n"
+            f"     `{s1['sha256'][:16]}...`, base AP {ap1.get('AP', float('nan')):.1f} / AP50 {ap1.get('AP50', float('nan')):.1f}): "
+            + frozen_stage_text(s1).replace("\n  ", "\n     ") + "\n"
+            f"  2. From that model, MobileNetV2 blocks {r['tune_from']}-18 (the last stage) also train, with the RPN, the box head\n"
+            f"     and the last layer (the 1x1 reduction stays): {r['iters']} iterations, batch {r['batch']}, {'AdamW' if r['optimizer'] == 'adamw' else 'SGD'} lr {r['lr']}\n"
+            f"     ({r['schedule']} schedule), weight decay 1e-4, BatchNorm statistics kept; the inputs of block\n"
+            f"     {r['tune_from']} cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s). "
+            f"The tuned blocks are in\n     this file ({'fp16'}); the earlier ones are the ImageNet weights.")
+        reproduce = (f"`make base-model` (= `{stage_command(s1)} --out STAGE1.pt`, then\n"
+                     f"`{stage_command(r)}`)")
+        frozen_text = "(blocks 0-13 frozen, not in this file: fetched at setup by `make setup`; the last stage tuned)"
+    else:
+        schedule_text = frozen_stage_text(r)
+        reproduce = f"`make base-model` (= `{stage_command(r)}`)"
+        frozen_text = "(frozen, not in this file: fetched at setup by `make setup`)"
     cfg = DetectorConfig()
     skip_text = (f" with block {cfg.skip_block - 1}'s output (96 ch) joined to the last map (1280 ch)"
                  if cfg.skip_block else "")
@@ -180,7 +282,7 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
     text = f"""# Base detector: `{ckpt.name}`
 
 Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
-(frozen, not in this file: fetched at setup by `make setup`){skip_text}, a 1x1 conv to 256, an RPN
+{frozen_text}{skip_text}, a 1x1 conv to 256, an RPN
 (anchors {list(DetectorConfig().anchor_sizes)} x ratios {list(DetectorConfig().aspect_ratios)} on the stride-{DetectorConfig().backbone_stride} map; the last MobileNetV2 stage dilated),
 a two-layer box head (512-d) and TFA's cosine last layer (scale 20) with slots for background,
 the base classes and {args.novel_capacity} novel slots. Input {r['input_size']}x{r['input_size']} (square resize).
@@ -190,10 +292,7 @@ Stored in fp16; loaded as fp32 by `shared.detector.load_checkpoint`.
   split `{args.train_splits}`: {r['train_images']} images, {r['train_boxes']} boxes of the base classes.
   Boxes of every other class (puffin, starfish, stingray) were removed; their images stay as background.
 - **Base classes** (slot order): {', '.join(r['base_classes'])}
-- **Schedule**: {r['iters']} iterations, batch {r['batch']} images, {opt_text}, weight decay 1e-4,
-  lr {r['lr']} (linear warm-up, x0.1 at 70 % and 90 %), horizontal-flip augmentation; {grad_text}; ImageNet
-  features frozen and cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s).
-  Seed {r['seed']}.
+- **Schedule**: {schedule_text}
 - **Base AP** (pycocotools, COCO AP 0.5:0.95 / AP50, on `{r.get('eval_splits', '-')}`, {r.get('eval_images', 0)} images):
   mean **{ap.get('AP', float('nan')):.1f} / {ap.get('AP50', float('nan')):.1f}**
 
@@ -204,7 +303,7 @@ Stored in fp16; loaded as fp32 by `shared.detector.load_checkpoint`.
 - **Model id** (hash of everything frozen): `{r['model_id']}`
 - **File**: {r['bytes']} bytes, sha256 `{r['sha256']}`
 
-Reproduce: `make base-model` (= `airint train-base --iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']} --reduce {r['reduce']}{' --joint' if r['joint'] else ''} --threads {r['threads']}`).
+Reproduce: {reproduce}.
 """
     card.parent.mkdir(parents=True, exist_ok=True)
     card.write_text(text)

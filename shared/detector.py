@@ -2,8 +2,10 @@
 
 Parts, each a module you can swap (torchvision's ``FasterRCNN(backbone, box_predictor=...)``):
 
-* ``model.backbone.features`` - ImageNet MobileNetV2 ``features`` (frozen always, fetched at setup);
-  with block 13's output joined to the last map (:class:`SkipFeatures`, ``skip_block``);
+* ``model.backbone.features`` - ImageNet MobileNetV2 ``features`` (fetched at setup), with block
+  13's output joined to the last map (:class:`SkipFeatures`, ``skip_block``); base training's
+  second stage tunes the last stage (blocks >= ``model.tuned_from``), which the checkpoint then
+  carries; frozen in fine-tuning;
 * ``model.backbone.reduce``   - 1x1 conv 1376 -> 256 + ReLU: a whitened PCA of those features,
   fixed in base training (:func:`set_pca_reduction`), or learned (``--reduce learned``);
 * ``model.rpn``, ``model.roi_heads.box_head`` - trained in base training, then frozen;
@@ -331,16 +333,26 @@ def model_id(model: FasterRCNN) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# Checkpoint: everything but the ImageNet features (fetched at setup), fp16
+# Checkpoint: everything but the ImageNet features (fetched at setup; the blocks base training
+# tuned are stored), fp16
 # ---------------------------------------------------------------------------------------------
+def stored_key(model: FasterRCNN, key: str) -> bool:
+    """Whether the checkpoint holds tensor ``key``: everything but the ImageNet features, except
+    the MobileNetV2 blocks that base training tuned (``model.tuned_from``: blocks >= it; 0 = none)."""
+    if not key.startswith("backbone.features."):
+        return True
+    start = getattr(model, "tuned_from", 0)
+    return bool(start) and int(key.split(".")[2]) >= start
+
+
 def save_checkpoint(model: FasterRCNN, path: str | Path, meta: dict | None = None, dtype=torch.float16) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: (v.to(dtype) if v.is_floating_point() else v)
-             for k, v in model.state_dict().items() if not k.startswith("backbone.features.")}
+             for k, v in model.state_dict().items() if stored_key(model, k)}
     pred = last_layer(model)
     blob = {"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(), "slot_names": list(pred.slot_names),
-            "state": state, "meta": dict(meta or {})}
+            "state": state, "meta": dict(meta or {}), "tuned_from": int(getattr(model, "tuned_from", 0))}
     buf = io.BytesIO()
     torch.save(blob, buf)
     path.write_bytes(buf.getvalue())
@@ -361,7 +373,8 @@ def load_checkpoint(path: str | Path, backbone_weights: str | nn.Module | None =
     pred.slot_names = list(slots)
     state = {k: v.float() if v.is_floating_point() else v for k, v in blob["state"].items()}
     missing, unexpected = model.load_state_dict(state, strict=False)
-    missing = [k for k in missing if not k.startswith("backbone.features.")]
+    model.tuned_from = int(blob.get("tuned_from", 0))  # the ImageNet blocks >= it came from the file
+    missing = [k for k in missing if stored_key(model, k)]
     if missing or unexpected:
         raise ValueError(f"{path}: checkpoint does not fit the model (missing {missing[:3]}, unexpected {unexpected[:3]})")
     model.meta = blob.get("meta", {})

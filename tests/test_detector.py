@@ -78,6 +78,35 @@ def test_checkpoint_round_trip_keeps_id_and_outputs(tiny, tmp_path):
     assert [d.label for d in a] == [d.label for d in b]
 
 
+def test_tuned_backbone_blocks_travel_in_the_checkpoint(tiny, tmp_path):
+    """Base training's second stage tunes the last MobileNetV2 stage: those blocks are stored (the
+    earlier ones still come from the ImageNet weights), loaded over them and hashed into the id."""
+    import copy
+
+    imagenet = copy.deepcopy(tiny.backbone.features)       # what a fresh load would fetch
+    model = copy.deepcopy(tiny)
+    with torch.no_grad():
+        model.backbone.features[14].conv[0][0].weight.mul_(1.5)
+        model.backbone.features[3].conv[0][0].weight.mul_(1.5)   # below the tuned blocks: not stored
+    model.tuned_from = 14
+    path = save_checkpoint(model, tmp_path / "tuned.pt", dtype=torch.float32)
+    stored = torch.load(path, weights_only=True)["state"]
+    assert any(k.startswith("backbone.features.14.") for k in stored)
+    assert any(k.startswith("backbone.features.18.") for k in stored)
+    assert not any(k.startswith("backbone.features.13.") or k.startswith("backbone.features.3.") for k in stored)
+    back = load_checkpoint(path, backbone_weights=copy.deepcopy(imagenet))
+    assert back.tuned_from == 14
+    assert torch.equal(back.backbone.features[14].conv[0][0].weight, model.backbone.features[14].conv[0][0].weight)
+    assert torch.equal(back.backbone.features[3].conv[0][0].weight, imagenet[3].conv[0][0].weight)
+    assert model_id(back) != model_id(tiny)
+    # a file that says it holds tuned blocks but lacks one is refused, not silently ImageNet
+    blob = torch.load(path, weights_only=True)
+    blob["state"] = {k: v for k, v in blob["state"].items() if not k.startswith("backbone.features.15.")}
+    torch.save(blob, tmp_path / "broken.pt")
+    with pytest.raises(ValueError, match="does not fit"):
+        load_checkpoint(tmp_path / "broken.pt", backbone_weights=copy.deepcopy(imagenet))
+
+
 def test_fp16_checkpoint_is_small(tiny, tmp_path):
     path = save_checkpoint(tiny, tmp_path / "m16.pt")
     n_params = sum(v.numel() for k, v in tiny.state_dict().items() if not k.startswith("backbone.features."))
@@ -122,3 +151,15 @@ def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
     card = (tmp_path / "MODEL_CARD.md").read_text()
     assert hashlib.sha256(out.read_bytes()).hexdigest() in card and f"`{model_id(model)}`" in card
     assert "adamw" in card
+    # the second stage: the last MobileNetV2 stage trains too, starting from the first stage's model
+    out2 = tmp_path / "m2.pt"
+    assert train_base(["--max-images", "4", "--iters", "2", "--batch", "2", "--init", str(out), "--tune-from", "14",
+                       "--schedule", "cosine", "--lr", "1e-4", "--out", str(out2), "--card", str(tmp_path / "M2.md")]) == 0
+    tuned = load_checkpoint(out2)
+    assert tuned.tuned_from == 14 and model_id(tuned) != model_id(model)
+    assert not torch.equal(tuned.backbone.features[14].conv[0][0].weight, model.backbone.features[14].conv[0][0].weight)
+    assert torch.equal(tuned.backbone.features[13].conv[0][0].weight, model.backbone.features[13].conv[0][0].weight)
+    card2 = (tmp_path / "M2.md").read_text()
+    assert "two stages" in card2 and hashlib.sha256(out.read_bytes()).hexdigest()[:16] in card2
+    with pytest.raises(SystemExit, match="--init"):
+        train_base(["--max-images", "4", "--iters", "2", "--tune-from", "14", "--out", str(tmp_path / "x.pt")])

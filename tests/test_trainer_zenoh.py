@@ -149,11 +149,13 @@ def test_annotation_to_robot_detection_with_restarts(router, images, tmp_path):
             return bool(correct)
 
         if not wait_until(detected, 40, 0.3):
-            # Known gap (docs/detector.md): the committed base model is weak (base AP50 7.3, novel
-            # AP50 0-1.5 after fine-tuning), so the new class is not yet found where it is on
-            # held-out photos. Everything above is asserted.
+            # Known gap (docs/detector.md, "Status"): the committed base model is weak (its AP is in
+            # models/base/MODEL_CARD.md; novel AP50 after fine-tuning stays near 1), so the new class
+            # is not yet reliably found where it is on held-out photos. Everything above is asserted.
             pytest.xfail(f"no {NOVEL} box on a {NOVEL} in {seq} held-out frames "
                          f"({len(found)} {NOVEL} boxes elsewhere)")
+        print(f"held-out {NOVEL} photos: a box on one of them after {seq} frames "
+              f"({len(correct)} of {len(found)} {NOVEL} boxes on an instance)")
     finally:
         robot.close()
         trainer.close()
