@@ -111,7 +111,8 @@ def test_camera_filter_base_with_acks(router, frames_dir, tmp_path):
                          and base.filter_counter("acked") == base.filter_counter("selected")
                          and base.filter_counter("outbox_count") == 0, 60), (base.latest_status, filt.output)
         seqs = sorted({s.seq for s in base.received})
-        assert seqs == list(range(len(seqs))) and len(seqs) >= 10
+        # consecutive scene ids (a fresh outbox starts at the clock in ms: services/robot/outbox.py)
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and len(seqs) >= 10
         scene = base.received[0]
         img = cv2.imdecode(np.frombuffer(scene.jpeg, np.uint8), cv2.IMREAD_COLOR)
         assert img.shape == (scene.height, scene.width, 3) == (320, 320, 3)
