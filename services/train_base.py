@@ -263,14 +263,15 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
             f"two stages.\n  1. Frozen ImageNet features (`{stage_command(s1)}`, sha256 of its output\n"
             f"     `{s1['sha256'][:16]}...`, base AP {ap1.get('AP', float('nan')):.1f} / AP50 {ap1.get('AP50', float('nan')):.1f}): "
             + frozen_stage_text(s1).replace("\n  ", "\n     ") + "\n"
-            f"  2. From that model, MobileNetV2 blocks {r['tune_from']}-18 (the last stage) also train, with the RPN, the box head\n"
+            f"  2. From that model, MobileNetV2 blocks {r['tune_from']}-18{' (the last stage)' if r['tune_from'] == 14 else ''} also train, with the RPN, the box head\n"
             f"     and the last layer (the 1x1 reduction stays): {r['iters']} iterations, batch {r['batch']}, {'AdamW' if r['optimizer'] == 'adamw' else 'SGD'} lr {r['lr']}\n"
             f"     ({r['schedule']} schedule), weight decay 1e-4, BatchNorm statistics kept; the inputs of block\n"
             f"     {r['tune_from']} cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s). "
             f"The tuned blocks are in\n     this file ({'fp16'}); the earlier ones are the ImageNet weights.")
         reproduce = (f"`make base-model` (= `{stage_command(s1)} --out STAGE1.pt`, then\n"
                      f"`{stage_command(r)}`)")
-        frozen_text = "(blocks 0-13 frozen, not in this file: fetched at setup by `make setup`; the last stage tuned)"
+        frozen_text = (f"(blocks 0-{r['tune_from'] - 1} frozen, not in this file: fetched at setup by `make setup`; "
+                       f"blocks {r['tune_from']}-18 tuned)")
     else:
         schedule_text = frozen_stage_text(r)
         reproduce = f"`make base-model` (= `{stage_command(r)}`)"
