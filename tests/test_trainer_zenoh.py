@@ -150,7 +150,7 @@ def test_annotation_to_robot_detection_with_restarts(router, images, tmp_path):
 
         if not wait_until(detected, 40, 0.3):
             # Known gap (docs/detector.md, "Status"): the committed base model is weak (its AP is in
-            # models/base/MODEL_CARD.md; novel AP50 after fine-tuning stays near 1), so the new class
+            # models/base/MODEL_CARD.md; novel AP50 after fine-tuning stays below 1), so the new class
             # is not yet reliably found where it is on held-out photos. Everything above is asserted.
             pytest.xfail(f"no {NOVEL} box on a {NOVEL} in {seq} held-out frames "
                          f"({len(found)} {NOVEL} boxes elsewhere)")
