@@ -30,7 +30,7 @@ import torch
 from shared.detdata import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
                             predict_from_cache, transformed_input)
 from shared.detector import (DetectorConfig, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
-                             save_checkpoint, set_pca_reduction, stored_key)
+                             run_blocks, save_checkpoint, set_pca_reduction, stored_key)
 from services.detector_args import add_train_base_arguments as add_arguments  # noqa: F401 (main)
 from shared.paths import aquarium_dir
 
@@ -60,16 +60,6 @@ def build_feature_cache(model, images, flip: bool = True, log_file=None, upto: i
             bar.update()
     bar.close()
     return entries
-
-
-def run_blocks(features, x: torch.Tensor, start: int, stop: int, mid: torch.Tensor | None = None):
-    """Blocks ``start..stop-1`` of the (skip-tapped) MobileNetV2 features: ``(output, tap's output)``."""
-    tap = getattr(features, "tap", None)
-    for i in range(start, stop):
-        if i == tap:
-            mid = x
-        x = features[i](x)
-    return x, mid
 
 
 def tuned_features(model, batch: list) -> torch.Tensor:

@@ -113,11 +113,23 @@ class SkipFeatures(nn.Sequential):
         self.dilated_stride16 = getattr(features, "dilated_stride16", False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for i, layer in enumerate(self):
-            if i == self.tap:
-                mid = x
-            x = layer(x)
+        x, mid = run_blocks(self, x, 0, len(self))
         return torch.cat([mid, x], 1)
+
+
+def run_blocks(features: nn.Sequential, x: torch.Tensor, start: int, stop: int,
+               mid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Blocks ``start..stop-1`` of MobileNetV2 ``features``: ``(output, the skip tap's input)``.
+
+    The tap's input is ``mid`` unless the tap lies in the range (plain features: no tap). Base
+    training's second stage runs the tuned blocks from cached inputs with it.
+    """
+    tap = getattr(features, "tap", None)
+    for i in range(start, stop):
+        if i == tap:
+            mid = x
+        x = features[i](x)
+    return x, mid
 
 
 def feature_channels(features: nn.Module) -> int:
