@@ -105,14 +105,16 @@ def train(args) -> dict:
     if args.tune_from and not 1 <= args.tune_from < n_blocks:
         raise SystemExit(f"--tune-from must be in 1..{n_blocks - 1}")
     model.tuned_from = args.tune_from or getattr(model, "tuned_from", 0)
-    for p in model.parameters() if args.init else features.parameters():
+    # What this stage trains; everything else is frozen. Both stages train the RPN and the RoI
+    # heads; the first also learns (or PCA-sets, below) the 1x1 reduction, the second keeps it and
+    # tunes the MobileNetV2 blocks from --tune-from on.
+    trains = [model.rpn, model.roi_heads] + [features[i] for i in range(args.tune_from or n_blocks, n_blocks)]
+    if not args.init:
+        trains.append(model.backbone.reduce)
+    for p in model.parameters():
         p.requires_grad_(False)
-    if args.init:
-        for m in (model.rpn, model.roi_heads):
-            for p in m.parameters():
-                p.requires_grad_(True)
-    for i in range(args.tune_from or n_blocks, n_blocks):
-        for p in features[i].parameters():
+    for part in trains:
+        for p in part.parameters():
             p.requires_grad_(True)
     features.eval()  # BatchNorm keeps the ImageNet statistics (batches of a few images)
     t0 = time.monotonic()

@@ -159,6 +159,9 @@ def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
     assert tuned.tuned_from == 14 and model_id(tuned) != model_id(model)
     assert not torch.equal(tuned.backbone.features[14].conv[0][0].weight, model.backbone.features[14].conv[0][0].weight)
     assert torch.equal(tuned.backbone.features[13].conv[0][0].weight, model.backbone.features[13].conv[0][0].weight)
+    # the second stage keeps the first's 1x1 reduction and trains the heads
+    assert all(torch.equal(a, b) for a, b in zip(tuned.backbone.reduce.parameters(), model.backbone.reduce.parameters()))
+    assert not torch.equal(tuned.roi_heads.box_head.fc6.weight, model.roi_heads.box_head.fc6.weight)
     card2 = (tmp_path / "M2.md").read_text()
     assert "two stages" in card2 and hashlib.sha256(out.read_bytes()).hexdigest()[:16] in card2
     with pytest.raises(SystemExit, match="--init"):
