@@ -10,7 +10,7 @@ import time
 import msgpack
 import pytest
 
-from shared.protocol import Keys, SceneAck, Status
+from shared.protocol import Keys, Scene, SceneAck, Status, decode
 from services.annotator_ui.models import build_status, link_state
 from services.base.inbox import Inbox, check_scene, jpeg_size
 from services.base.store import LabeledBox, Store
@@ -89,8 +89,15 @@ def test_another_scene_under_a_used_number_is_counted_not_taken_for_a_resend(sto
     inbox.on_scene(scene_key("robot1", 5), make_scene("robot1", 5, stamp=1000.0).encode())
     inbox.on_scene(scene_key("robot1", 5), make_scene("robot1", 5, stamp=1000.0).encode())   # a re-send
     assert inbox.counters()["seq_conflicts"] == 0
-    inbox.on_scene(scene_key("robot1", 5), make_scene("robot1", 5, stamp=2000.0).encode())   # a wiped robot
+    other = make_scene("robot1", 5, stamp=2000.0).encode()                                   # a wiped robot
+    assert inbox.on_scene(scene_key("robot1", 5), other) == SceneAck("robot1", 5)
     assert inbox.counters()["seq_conflicts"] == 1
+    # nothing is lost: the other scene is kept aside as received (once, however often it is re-sent)
+    assert inbox.on_scene(scene_key("robot1", 5), other) == SceneAck("robot1", 5)
+    kept = list((store.root / "conflicts" / "robot1").iterdir())
+    assert [p.read_bytes() for p in kept] == [other]
+    assert decode(Scene, kept[0].read_bytes()).stamp == 2000.0
+    assert store.scenes("all")[0] == 1 and store.scene(store.scenes("all")[1][0].id).stamp == 1000.0
 
 
 def test_same_seq_of_two_robots_are_two_scenes(store):

@@ -105,10 +105,17 @@ class Inbox:
             if stored is not None and stored.origin == "robot" and abs(stored.stamp - scene.stamp) > 1e-3:
                 # Not a re-send: another scene under a used number. A fresh outbox numbers from the
                 # clock in ms (services/robot/outbox.py), so only a robot whose clock went back gets here.
+                try:
+                    kept = self.store.keep_conflict(scene.robot, scene.seq, scene.stamp, payload)
+                except OSError as e:
+                    self.store_errors += 1
+                    log.error("scene %s/%d (another scene under a used number) not kept (%s); no ack",
+                              scene.robot, scene.seq, e)
+                    return None
                 self.seq_conflicts += 1
                 log.error("scene %s/%d: the robot re-used this number for another scene (taken %.3f, the stored "
-                          "one %.3f): its data dir was lost and its clock is behind; this scene is not kept",
-                          scene.robot, scene.seq, scene.stamp, stored.stamp)
+                          "one %.3f): its data dir was lost and its clock is behind; kept aside in %s, not queued",
+                          scene.robot, scene.seq, scene.stamp, stored.stamp, kept)
         self.acks += 1
         return SceneAck(scene.robot, scene.seq)
 

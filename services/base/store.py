@@ -325,6 +325,15 @@ class Store:
                 self._seen(scene.robot, received)
             return int(cur.lastrowid), True
 
+    def keep_conflict(self, robot: str, seq: int, stamp: float, payload: bytes) -> Path:
+        """Keep aside, as received, a scene that came under a number already used for another one
+        (``conflicts/{robot}/{seq}-{stamp in ms}.scene``, the wire message): the scenes table has
+        one row per (robot, seq), and the robot cannot tell the two apart in verdicts."""
+        path = self.root / "conflicts" / robot / f"{seq:010d}-{round(stamp * 1000)}.scene"
+        if not path.exists():  # a re-send of the kept one
+            write_file_durably(path, payload)
+        return path
+
     def _seen(self, robot: str, now: float) -> None:
         self.db.execute("INSERT INTO robots (robot, first_seen, last_seen) VALUES (?, ?, ?) "
                         "ON CONFLICT (robot) DO UPDATE SET last_seen = MAX(last_seen, excluded.last_seen)",
