@@ -73,6 +73,9 @@ def add_fsod_arguments(p: argparse.ArgumentParser) -> None:
                    help="imprinted weights: mean box feature minus the shot image's mean background feature, or the plain mean")
     p.add_argument("--fixed", choices=["base", "none"], default="base",
                    help="rows of the last layer fine-tuning leaves as they are: background + base classes, or none (TFA's protocol)")
+    p.add_argument("--regression", choices=["base-mean", "train"], default="base-mean",
+                   help="AirInteraction and imprint: a new class's box regression stays the base classes' mean, or is "
+                        "fine-tuned on its shots (the TFA baseline always fine-tunes it, as in the paper)")
     p.add_argument("--score-thresh", type=float, default=0.5,
                    help="the robot's score threshold (detector.score_thresh) for the images-hit / false-alarm columns")
     p.add_argument("--methods", default="tfa,air,imprint", help="comma-separated subset of tfa, air, imprint")

@@ -123,7 +123,9 @@ def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, nov
     clock = Clock(args.clock)
     curve = []
     fixed = [0] + [pred.slot_of(c) for c in args.base_list] if args.fixed == "base" else []
-    ft = FineTuner(pred, lr=args.lr, seed=seed, fixed_slots=fixed)
+    # the TFA baseline trains its (randomly initialised) regression, as the paper does
+    ft = FineTuner(pred, lr=args.lr, seed=seed, fixed_slots=fixed,
+                   train_regression=method == "tfa" or args.regression == "train")
     centred = args.imprint == "centred"
     base_items = [(i, b, "base") for i, b in shots_base]
     if method == "imprint":
@@ -261,8 +263,8 @@ def plot(summary: dict, path: str, shots) -> None:
 
 
 SETTINGS = ("model_id", "base", "novel", "budget_s", "checkpoints_s", "arrival_s", "lr", "batch", "imprint", "fixed",
-            "clock", "train_splits", "eval_splits", "eval_images", "score_thresh")
-SETTING_DEFAULTS = {"score_thresh": 0.5}  # settings older result files lack
+            "clock", "train_splits", "eval_splits", "eval_images", "score_thresh", "regression")
+SETTING_DEFAULTS = {"score_thresh": 0.5, "regression": "train"}  # settings older result files lack (and had)
 
 
 def group_runs(records: list[dict]) -> dict:
@@ -350,7 +352,7 @@ def run(args) -> dict:
         checkpoints.append(args.budget)
     settings = {"model_id": model_id(model), "base": base, "novel": novel, "budget_s": args.budget,
                 "checkpoints_s": checkpoints, "arrival_s": args.arrival, "lr": args.lr, "batch": args.batch,
-                "imprint": args.imprint, "fixed": args.fixed, "clock": args.clock, "score_thresh": args.score_thresh,
+                "imprint": args.imprint, "fixed": args.fixed, "regression": args.regression, "clock": args.clock, "score_thresh": args.score_thresh,
                 "train_splits": args.train_splits, "eval_splits": args.eval_splits, "eval_images": len(eval_imgs)}
     records: list[dict] = []
     if args.resume:

@@ -230,12 +230,18 @@ class FineTuner:
     ``fixed_slots``: slots whose classifier and regression rows stay as they are (e.g. background
     and the base classes, so that fine-tuning on a few K-shot base images cannot forget them; the
     TFA protocol trains every row). Only the other rows move.
+
+    ``train_regression``: False keeps every row's box regression as it is (a new class keeps the
+    base classes' mean it was given by ``add_class``) and trains the classifier only. Fitted on
+    1-3 boxes, the class-specific regression overfit within seconds and took most of the new
+    class's AP with it (docs/detector.md, "Fine-tuning that keeps the imprint").
     """
 
     def __init__(self, predictor: CosineBoxPredictor, lr: float = 0.01, momentum: float = 0.9,
                  weight_decay: float = 1e-4, rois_per_image: int = 128, positive_fraction: float = 0.25,
-                 seed: int = 0, fixed_slots: Sequence[int] = ()):
+                 seed: int = 0, fixed_slots: Sequence[int] = (), train_regression: bool = True):
         self.predictor = predictor
+        self.train_regression = bool(train_regression)
         self.fixed_slots = sorted(set(int(s) for s in fixed_slots))
         self.lr, self.momentum, self.weight_decay = lr, momentum, weight_decay
         self.rois_per_image = rois_per_image
@@ -248,8 +254,9 @@ class FineTuner:
 
     def _make_optimizer(self) -> None:
         self._params = [id(p) for p in self.predictor.parameters()]
-        self.opt = torch.optim.SGD(self.predictor.parameters(), lr=self.lr, momentum=self.momentum,
-                                   weight_decay=self.weight_decay)
+        p = self.predictor
+        params = [p.cls_weight] + ([p.bbox_pred.weight, p.bbox_pred.bias] if self.train_regression else [])
+        self.opt = torch.optim.SGD(params, lr=self.lr, momentum=self.momentum, weight_decay=self.weight_decay)
 
     def add(self, cache: ImageCache) -> None:
         self.pool[cache.key] = cache
@@ -274,7 +281,7 @@ class FineTuner:
         self.predictor.train()
         f, l, r = self.batch(keys)
         cls_loss, box_loss = last_layer_loss(self.predictor, f, l, r)
-        loss = cls_loss + box_loss
+        loss = cls_loss + box_loss if self.train_regression else cls_loss
         self.opt.zero_grad()
         loss.backward()
         if self.fixed_slots:

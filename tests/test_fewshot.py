@@ -125,6 +125,31 @@ def test_fixed_slots_stay_put_while_the_others_learn(tiny):
     assert not torch.equal(w[3], before["cls_weight"][3])  # the novel class trains
 
 
+def test_without_regression_training_a_new_class_keeps_the_base_mean_regression(tiny):
+    pred = CosineBoxPredictor(last_layer(tiny).in_features, ["a", "b"], novel_capacity=2)
+    with torch.no_grad():  # distinct base regressions, so their mean is not the init
+        pred.bbox_pred.weight.normal_(0, 0.1, generator=torch.Generator().manual_seed(1))
+    c = cache_image(tiny, _image(1), np.array([[40, 30, 100, 80]], np.float32), ["n"], key="1")
+    c.features = torch.randn(c.features.shape, generator=torch.Generator().manual_seed(0))
+    slot = imprint(pred, "n", c.gt_features("n"), c.background_features())
+    bw = lambda: pred.bbox_pred.weight.data.view(pred.num_slots, 4, -1)  # noqa: E731
+    assert torch.allclose(bw()[slot], bw()[1:3].mean(0))
+    before = {k: v.clone() for k, v in pred.state_dict().items()}
+    ft = FineTuner(pred, lr=0.05, seed=0, fixed_slots=[0, 1, 2], train_regression=False)
+    ft.add(c)
+    for _ in range(20):
+        ft.step(["1"])
+    assert torch.equal(pred.bbox_pred.weight.data, before["bbox_pred.weight"])  # weight decay and momentum too
+    assert torch.equal(pred.bbox_pred.bias.data, before["bbox_pred.bias"])
+    assert not torch.equal(pred.cls_weight.data[slot], before["cls_weight"][slot])  # the classifier trains
+    # with it (TFA's recipe) the new class's regression moves
+    ft2 = FineTuner(pred, lr=0.05, seed=0, fixed_slots=[0, 1, 2])
+    ft2.add(c)
+    for _ in range(5):
+        ft2.step(["1"])
+    assert not torch.equal(bw()[slot], before["bbox_pred.weight"].view(pred.num_slots, 4, -1)[slot])
+
+
 def test_imprint_gt_features_come_from_the_cache(tiny):
     c = cache_image(tiny, _image(2), np.array([[40, 30, 100, 80], [0, 0, 30, 30]], np.float32), ["n", "a"], key="k")
     assert c.gt_features().shape[0] == 2 and c.gt_features("n").shape[0] == 1

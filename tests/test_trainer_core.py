@@ -68,3 +68,19 @@ def test_bad_annotation_or_missing_image_is_counted_not_fatal(scene):
                      [{"box": [1.0, 1.0, 9.0, 9.0], "label": "ray", "score": 1.0}], 0.0).encode()
     assert core.on_annotation("k", bad) is None
     assert core.rejected == 2 and not core.wants_training()
+
+
+def test_a_new_class_keeps_the_base_mean_regression_unless_told_to_train_it(scene):
+    from shared.config import ConfigError
+
+    reg = lambda core: core.predictor.bbox_pred.weight.detach().clone()  # noqa: E731
+    core = TrainerCore(tiny(), None, scene, idle_after_iters=20)
+    core.on_annotation("k", ann(1, "ray"))
+    before = reg(core)
+    assert core.train(5.0) == 20 and torch.equal(reg(core), before)
+    tfa_like = TrainerCore(tiny(), None, scene, idle_after_iters=20, regression="train")
+    tfa_like.on_annotation("k", ann(1, "ray"))
+    before = reg(tfa_like)
+    assert tfa_like.train(5.0) == 20 and not torch.equal(reg(tfa_like), before)
+    with pytest.raises(ConfigError, match="trainer.regression"):
+        TrainerCore(tiny(), None, scene, regression="free")

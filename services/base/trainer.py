@@ -37,11 +37,13 @@ class TrainerCore:
 
     def __init__(self, model, state_dir: Path | None, image_root: Path, ratio: float = 3.0, lr: float = 0.01,
                  batch: int = 4, idle_after_iters: int = 10000, head_dtype: str = "float16", seed: int = 0,
-                 imprint: str = "centred", fixed: str = "base"):
+                 imprint: str = "centred", fixed: str = "base", regression: str = "base-mean"):
         if imprint not in ("centred", "plain"):
             raise ConfigError(f"trainer.imprint must be \"centred\" or \"plain\", got {imprint!r}")
         if fixed not in ("base", "none"):
             raise ConfigError(f"trainer.fixed must be \"base\" or \"none\", got {fixed!r}")
+        if regression not in ("base-mean", "train"):
+            raise ConfigError(f"trainer.regression must be \"base-mean\" or \"train\", got {regression!r}")
         self.model = model.eval()
         self.model_id = model_id(model)
         self.base_classes = last_layer(model).class_names
@@ -51,7 +53,8 @@ class TrainerCore:
         # background and base rows stay fixed (fixed = "base"): fine-tuning on a few K-shot base
         # images otherwise forgot the base classes (base AP 2.0 -> 0.4-0.8; docs/detector.md)
         frozen = [0] + [self.predictor.slot_of(c) for c in self.base_classes] if fixed == "base" else []
-        self.ft = FineTuner(self.predictor, lr=lr, seed=seed, fixed_slots=frozen)
+        self.ft = FineTuner(self.predictor, lr=lr, seed=seed, fixed_slots=frozen,
+                            train_regression=regression == "train")
         self.sampler = WeightedMixtureSampler(ratio=ratio, seed=seed)
         self.batch, self.idle_after_iters, self.head_dtype = batch, idle_after_iters, head_dtype
         self.state_dir = Path(state_dir) if state_dir else None
@@ -201,7 +204,8 @@ def core_from_config(cfg) -> TrainerCore:
     image_root = t["image_root"] or _section(cfg, "base").get("data_dir") or "var/base"
     state = Path(cfg["runtime"]["state_dir"]) / "trainer"
     core = TrainerCore(model, state, Path(image_root), t["ratio"], t["lr"], t["batch"], t["idle_after_iters"],
-                       t["head_dtype"], imprint=t["imprint"], fixed=t["fixed"])
+                       t["head_dtype"], imprint=t["imprint"], fixed=t["fixed"],
+                       regression=t["regression"])
     dataset = t["base_dataset"] or (str(aquarium_dir()) if aquarium_dir().exists() else "")
     if dataset and t["base_shots"] > 0:
         images, _ = load_split(dataset, t["base_splits"], keep=core.base_classes)
