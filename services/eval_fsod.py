@@ -343,6 +343,15 @@ def run(args) -> dict:
     missing = [c for c in base if last_layer(model).slot_of(c) is None]
     if missing:
         raise SystemExit(f"base classes {missing} are not in the checkpoint's classes {last_layer(model).class_names}")
+    if set(base) & set(novel):
+        raise SystemExit(f"classes both base and novel: {sorted(set(base) & set(novel))}")
+    for c in novel:
+        if last_layer(model).slot_of(c) is not None:
+            # Otherwise its trained row would be reused and the run would measure nothing. The box
+            # head and RPN were still trained on it: this measures the fine-tuning, not novelty.
+            last_layer(model).remove_class(c)
+            print(f"eval fsod: {c} is one of the checkpoint's classes: its trained row is removed and it is "
+                  f"learned from the shots (the frozen layers were trained on it)", file=sys.stderr)
     train_imgs, _ = load_split(dataset, args.train_splits.split(","), keep=base + novel)
     eval_imgs, _ = load_split(dataset, args.eval_splits.split(","), keep=base + novel)
     if args.max_eval_images:

@@ -241,6 +241,20 @@ class CosineBoxPredictor(nn.Module):
                 b[slot] = 0.0
         return slot
 
+    def remove_class(self, name: str) -> int:
+        """Free ``name``'s slot (its rows back to a random init); returns the slot. For evaluation:
+        a class the base model was trained on, learned again from a few shots like a new one."""
+        slot = self.slot_of(name)
+        if slot is None or slot == 0:
+            raise ValueError(f"no class {name!r} to remove")
+        with torch.no_grad():
+            self.slot_names[slot] = ""
+            self.active[slot] = False
+            self.cls_weight[slot].normal_(0, 0.01)
+            self.bbox_pred.weight.view(self.num_slots, 4, -1)[slot].normal_(0, 0.001)
+            self.bbox_pred.bias.view(self.num_slots, 4)[slot].zero_()
+        return slot
+
     def grow(self, extra: int = 10) -> None:
         """Add ``extra`` unused slots (the paper's capacity was fixed; ours is not)."""
         extra = int(extra)

@@ -100,3 +100,27 @@ def test_operating_point_counts_images_hit_and_false_alarms():
 def test_cpu_clock_needs_one_thread():
     with pytest.raises(SystemExit, match="--threads 1"):
         run(*SMALL, "--seeds", 1, "--threads", 2)
+
+
+def test_a_checkpoint_class_given_as_novel_is_learned_again_from_its_shots(tmp_path, capsys):
+    """--novel shark (a base class of the checkpoint): its trained row goes, so the shots matter."""
+    res = run("--base", "fish,jellyfish,penguin", "--novel", "shark", "--shots", 1, "--methods", "imprint",
+              "--budget", 1, "--checkpoints", 1, "--max-eval-images", 4, "--seeds", 1)
+    assert "shark is one of the checkpoint's classes" in capsys.readouterr().err
+    assert res["novel"] == ["shark"] and res["runs"][0]["method"] == "imprint"
+    with pytest.raises(SystemExit, match="both base and novel"):
+        run("--base", "fish,shark", "--novel", "shark", "--methods", "imprint", "--max-eval-images", 4)
+
+
+def test_remove_class_frees_the_slot_for_a_new_weight():
+    import torch
+
+    from shared.detector import CosineBoxPredictor
+
+    pred = CosineBoxPredictor(16, ["a", "b"], novel_capacity=1)
+    trained = pred.cls_weight.data[2].clone()
+    assert pred.remove_class("b") == 2 and pred.class_names == ["a"] and not pred.active[2]
+    assert not torch.equal(pred.cls_weight.data[2], trained)
+    assert pred.add_class("b", torch.ones(16)) == 2 and pred.class_names == ["a", "b"]
+    with pytest.raises(ValueError):
+        pred.remove_class("zebra")
