@@ -361,7 +361,8 @@ def run(args) -> dict:
         checkpoints.append(args.budget)
     settings = {"model_id": model_id(model), "base": base, "novel": novel, "budget_s": args.budget,
                 "checkpoints_s": checkpoints, "arrival_s": args.arrival, "lr": args.lr, "batch": args.batch,
-                "imprint": args.imprint, "fixed": args.fixed, "regression": args.regression, "clock": args.clock, "score_thresh": args.score_thresh,
+                "imprint": args.imprint, "fixed": args.fixed, "regression": args.regression, "clock": args.clock,
+                "score_thresh": args.score_thresh,
                 "train_splits": args.train_splits, "eval_splits": args.eval_splits, "eval_images": len(eval_imgs)}
     records: list[dict] = []
     if args.resume:
