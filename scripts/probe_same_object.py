@@ -11,8 +11,10 @@ base checkpoint's last layer and
 2. runs the robot's detector (:func:`shared.detector.detect`, threshold 0.5) on the move's other
    frames and on every 25th frame of the replay that shows no novel class.
 
-A later frame counts as hit when a box of the class lies on an instance of it (IoU >= 0.5).
-``--iterations 0`` measures the imprint alone.
+A later frame counts as hit when a box of the class scoring at least the threshold lies on an
+instance of it (IoU >= 0.5); a frame without novel classes is a false alarm when any box of the
+class reaches the threshold. ``--iterations 0`` measures the imprint alone; ``--thresholds``
+gives one table row per score threshold (the robot's is 0.5, ``detector.score_thresh``).
 
     .venv/bin/python scripts/probe_same_object.py --iterations 2000
 """
@@ -41,13 +43,18 @@ from shared.paths import aquarium_dir  # noqa: E402
 from shared.protocol import Annotation  # noqa: E402
 from shared.replay import MissionReplay, load_dataset  # noqa: E402
 
-THRESH = 0.5  # detector.score_thresh
+LOWEST = 0.05  # scores below this are never boxes (the model's box_score_thresh)
 
 
-def hit(model, frame, cls: str) -> bool:
+def best_on_instance(model, frame, cls: str) -> float:
+    """The highest score of a ``cls`` box on an instance of it (IoU >= 0.5); 0 if none."""
     gt = torch.tensor([b for b, lab in zip(frame.boxes, frame.labels) if lab == cls])
-    return any(d.label == cls and float(box_iou(torch.tensor([d.box]), gt).max()) >= 0.5
-               for d in detect(model, frame.image, THRESH))
+    return max([d.score for d in detect(model, frame.image, LOWEST)
+                if d.label == cls and float(box_iou(torch.tensor([d.box]), gt).max()) >= 0.5], default=0.0)
+
+
+def best_anywhere(model, frame, cls: str) -> float:
+    return max([d.score for d in detect(model, frame.image, LOWEST) if d.label == cls], default=0.0)
 
 
 def main(argv=None) -> int:
@@ -56,6 +63,7 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=2000, help="fine-tuning steps after the imprint (0 = imprint only)")
     ap.add_argument("--ratio", type=float, default=3.0, help="trainer.ratio")
     ap.add_argument("--seed", type=int, default=0, help="replay seed")
+    ap.add_argument("--thresholds", type=float, nargs="+", default=[0.5], help="score thresholds to report")
     ap.add_argument("--dataset", default="", help="YOLO data set (default ../shared/data/aquarium)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -89,21 +97,23 @@ def main(argv=None) -> int:
                                                [{"box": box, "label": cls, "score": 1.0}], 0.0).encode())
         for _ in range(args.iterations):
             core.ft.step(core.sampler.sample(core.batch))
-        later = [hit(model, f, cls) for f in frames[1:]]
-        alarms = float(np.mean([any(d.label == cls for d in detect(model, f.image, THRESH)) for f in without]))
-        rows.append((cls, float(np.mean(later)), alarms))
-        print(f"probe: move {segment} ({cls}): {sum(later)} of {len(later)} later frames hit, "
-              f"false alarms {alarms:.0%} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
+        later = np.array([best_on_instance(model, f, cls) for f in frames[1:]])
+        alarms = np.array([best_anywhere(model, f, cls) for f in without])
+        rows.append((cls, later, alarms))
+        t = args.thresholds[0]
+        print(f"probe: move {segment} ({cls}): {int((later >= t).sum())} of {len(later)} later frames hit at {t:g}, "
+              f"false alarms {np.mean(alarms >= t):.0%} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     print(f"{len(rows)} camera moves over photos of {', '.join(novel)}; false alarms on {len(without)} frames "
           f"without them; {args.iterations} iterations, r = {args.ratio:g}")
-    print("| class | moves | later frames hit | moves with a hit | false alarms |")
-    print("|---|---:|---:|---:|---:|")
-    for c in novel + ["all"]:
-        sel = [r for r in rows if c in ("all", r[0])]
-        if sel:
-            share = np.array([r[1] for r in sel])
-            print(f"| {c} | {len(sel)} | {share.mean():.0%} | {np.mean(share > 0):.0%} | "
-                  f"{np.mean([r[2] for r in sel]):.0%} |")
+    print("| threshold | class | moves | later frames hit | moves with a hit | false alarms |")
+    print("|---:|---|---:|---:|---:|---:|")
+    for t in args.thresholds:
+        for c in novel + ["all"]:
+            sel = [r for r in rows if c in ("all", r[0])]
+            if sel:
+                share = np.array([np.mean(r[1] >= t) for r in sel])
+                print(f"| {t:g} | {c} | {len(sel)} | {share.mean():.0%} | {np.mean(share > 0):.0%} | "
+                      f"{np.mean([np.mean(r[2] >= t) for r in sel]):.0%} |")
     return 0
 
 
