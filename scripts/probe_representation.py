@@ -35,6 +35,7 @@ import torch.nn.functional as F  # noqa: E402
 from torchvision.models.detection.image_list import ImageList  # noqa: E402
 from torchvision.ops import batched_nms, box_iou, roi_align  # noqa: E402
 
+from shared.boxes import ON_INSTANCE_IOU  # noqa: E402
 from shared.detdata import coco_ap, load_split, read_bgr, transformed_input  # noqa: E402
 from shared.detector import build_detector, load_checkpoint  # noqa: E402
 from shared.fewshot import k_shot_images  # noqa: E402
@@ -94,7 +95,7 @@ def score(ev_reps, kind, W, novel, eval_imgs, size):
         for ci, c in enumerate(novel):
             inst = [b for b, lab in zip(im.boxes, im.labels) if lab == c]
             if inst:
-                on = box_iou(orig, torch.as_tensor(np.asarray(inst, np.float32))).max(1)[0] >= 0.5
+                on = box_iou(orig, torch.as_tensor(np.asarray(inst, np.float32))).max(1)[0] >= ON_INSTANCE_IOU
                 reach[c].append(bool(on.any()))
                 best_pos[c].append(float(prob[on, ci].max()) if on.any() else 0.0)
             else:

@@ -34,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from torchvision.ops import box_iou  # noqa: E402
 
 from services.base.trainer import DEFAULT_CHECKPOINT, TrainerCore  # noqa: E402
+from shared.boxes import on_instance, truth_of  # noqa: E402
 from shared.detdata import load_split  # noqa: E402
 from shared.detector import detect, last_layer, load_checkpoint  # noqa: E402
 from shared.paths import aquarium_dir  # noqa: E402
@@ -47,10 +47,10 @@ LOWEST = 0.05  # scores below this are never boxes (the model's box_score_thresh
 
 
 def best_on_instance(model, frame, cls: str) -> float:
-    """The highest score of a ``cls`` box on an instance of it (IoU >= 0.5); 0 if none."""
-    gt = torch.tensor([b for b, lab in zip(frame.boxes, frame.labels) if lab == cls])
-    return max([d.score for d in detect(model, frame.image, LOWEST)
-                if d.label == cls and float(box_iou(torch.tensor([d.box]), gt).max()) >= 0.5], default=0.0)
+    """The highest score of a ``cls`` box on an instance of it (``shared.boxes.on_instance``); 0 if none."""
+    gt = truth_of(frame.boxes, frame.labels, cls)
+    return max([d.score for d in detect(model, frame.image, LOWEST) if d.label == cls and on_instance(d.box, gt)],
+               default=0.0)
 
 
 def best_anywhere(model, frame, cls: str) -> float:
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
         core.add_base_images(base_images, 3)
         first = frames[0]
         cv2.imwrite(str(tmp / "scene.jpg"), first.image, [cv2.IMWRITE_JPEG_QUALITY, 85])
-        box = next(list(b) for b, lab in zip(first.boxes, first.labels) if lab == cls)
+        box = truth_of(first.boxes, first.labels, cls)[0]
         h, w = first.image.shape[:2]
         core.on_annotation("probe", Annotation("probe", "robot", 1, "scene.jpg", w, h,
                                                [{"box": box, "label": cls, "score": 1.0}], 0.0).encode())
