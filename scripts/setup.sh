@@ -26,12 +26,29 @@ if [ ! -x "$VENV/bin/python" ]; then
   echo "setup: creating $VENV"
   "$PYTHON" -m venv "$VENV"
 fi
+# A registry download can arrive damaged (CI once failed on a playwright wheel whose sha256 did not
+# match the index's; the same file downloaded fine a day later). pip then stops the whole install, so
+# retry a few times, the later tries without pip's cache so a bad cached copy is not reused.
+pip_install() {
+  local attempt extra=()
+  for attempt in 1 2 3; do
+    if "$VENV/bin/pip" install -q --disable-pip-version-check "${extra[@]}" "$@" \
+        2> >(grep -v "is ignored: it is neither" >&2); then
+      return 0
+    fi
+    echo "setup: pip install failed (try $attempt of 3)" >&2
+    extra=(--no-cache-dir)
+    sleep $((attempt * 5))
+  done
+  echo "setup: pip install failed 3 times; check the network or the registry and rerun make setup" >&2
+  return 1
+}
 stamp="$VENV/.requirements.sha256"
 want=$(cat requirements.txt requirements-dev.txt pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "setup: installing pinned packages (torch is large: this takes a few minutes the first time)"
-  "$VENV/bin/pip" install -q --disable-pip-version-check -r requirements.txt -r requirements-dev.txt 2> >(grep -v "is ignored: it is neither" >&2)
-  "$VENV/bin/pip" install -q --disable-pip-version-check --no-deps -e . 2> >(grep -v "is ignored: it is neither" >&2)
+  pip_install -r requirements.txt -r requirements-dev.txt
+  pip_install --no-deps -e .
   echo "$want" > "$stamp"
 fi
 
