@@ -65,11 +65,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="replay seed")
     ap.add_argument("--thresholds", type=float, nargs="+", default=[0.5], help="score thresholds to report")
     ap.add_argument("--dataset", default="", help="YOLO data set (default ../shared/data/aquarium)")
+    ap.add_argument("--proposals", type=int, default=0,
+                    help="RPN proposals per frame on the robot's side (default: the checkpoint's, 150)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
     dataset = args.dataset or str(aquarium_dir())
     model = load_checkpoint(DEFAULT_CHECKPOINT)
+    if args.proposals:
+        rpn = model.rpn
+        rpn._post_nms_top_n["testing"] = args.proposals
+        rpn._pre_nms_top_n["testing"] = max(rpn._pre_nms_top_n["testing"], 2 * args.proposals)
     base_layer = copy.deepcopy(last_layer(model))
     replay = MissionReplay(load_dataset(dataset), size=(320, 320), seed=args.seed, boring_classes=("fish",))
     moves: dict[tuple[int, str], list] = {}

@@ -24,6 +24,8 @@ def register(sub, ev, robot, base=None):
     _bus_flags(p)
     p.add_argument("--checkpoint", dest="detector.checkpoint", help="base checkpoint (config detector.checkpoint)")
     p.add_argument("--score-thresh", dest="detector.score_thresh", type=float, help="publish boxes at or above this")
+    p.add_argument("--proposals", dest="detector.proposals", type=int,
+                   help="RPN proposals per frame (config detector.proposals; 0 = the checkpoint's)")
     if base is None:
         base = sub.add_parser("base", help="base-station services").add_subparsers(
             dest="base_command", metavar="SERVICE", required=True)

@@ -417,6 +417,22 @@ class Detection:
     score: float
 
 
+def set_test_proposals(model: FasterRCNN, n: int) -> int:
+    """RPN proposals per image at inference (0: keep the checkpoint's); returns the number in use.
+
+    Only the robot's side changes: the boxes' features, and so the model id and the heads, stay the
+    same. More proposals find more objects of the taught classes, whose objectness the base RPN
+    never learnt, and cost time in RoIAlign and the box head's first layer (docs/detector.md).
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"proposals must be a whole number >= 0 (0 = the checkpoint's), got {n!r}")
+    rpn = model.rpn
+    if n:
+        rpn._post_nms_top_n["testing"] = n
+        rpn._pre_nms_top_n["testing"] = max(model.config.rpn_pre_nms_test, 2 * n)
+    return rpn._post_nms_top_n["testing"]
+
+
 @torch.inference_mode()
 def detect(model: FasterRCNN, bgr: np.ndarray, score_thresh: float = 0.3) -> list[Detection]:
     """Boxes in the frame's pixels, labels by slot name, scores >= ``score_thresh``."""

@@ -166,3 +166,23 @@ def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
     assert "two stages" in card2 and hashlib.sha256(out.read_bytes()).hexdigest()[:16] in card2
     with pytest.raises(SystemExit, match="--init"):
         train_base(["--max-images", "4", "--iters", "2", "--tune-from", "14", "--out", str(tmp_path / "x.pt")])
+
+
+def test_robot_side_proposals_change_the_rpn_not_the_model_id():
+    from services.robot.detector import OnboardDetector
+
+    torch.manual_seed(0)
+    model = build_detector(["a", "b"], novel_capacity=2, config=SMALL, backbone_weights=None).eval()
+    before = model_id(model)
+    kept = OnboardDetector(model, "r1", 0.0)
+    assert kept.proposals == SMALL.rpn_post_nms_test
+    more = OnboardDetector(model, "r1", 0.0, proposals=120)
+    assert more.proposals == 120 and model.rpn._post_nms_top_n["testing"] == 120
+    assert model.rpn._pre_nms_top_n["testing"] >= 240
+    assert more.model_id == before              # heads trained at the base still apply
+    assert more.counters()["proposals"] == 120
+    img = (np.random.default_rng(0).random((96, 128, 3)) * 255).astype(np.uint8)
+    detect(model, img, 0.0)                     # runs with the new number
+    for bad in (-1, 2.5, True, "600"):
+        with pytest.raises(ValueError, match="proposals must be a whole number"):
+            OnboardDetector(model, "r1", 0.5, proposals=bad)

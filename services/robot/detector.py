@@ -16,7 +16,7 @@ import time
 import zenoh
 
 from shared.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, subscribe
-from shared.detector import detect, last_layer, load_checkpoint, model_id
+from shared.detector import detect, last_layer, load_checkpoint, model_id, set_test_proposals
 from shared.headsync import HeadRejected, apply_head
 from shared.protocol import Detections, HeadUpdate, Keys, ProtocolError, TrainerStatus, decode
 from services.robot.camera import decode_frame
@@ -28,8 +28,9 @@ log = logging.getLogger("detector")
 class OnboardDetector:
     """The detector's logic, free of Zenoh: heads in, frames in, Detections out."""
 
-    def __init__(self, model, robot: str, score_thresh: float = 0.5):
+    def __init__(self, model, robot: str, score_thresh: float = 0.5, proposals: int = 0):
         self.model = model.eval()
+        self.proposals = set_test_proposals(self.model, proposals)
         self.robot = robot
         self.model_id = model_id(model)
         self.base_classes = set(last_layer(model).class_names)
@@ -86,7 +87,7 @@ class OnboardDetector:
     def counters(self) -> dict:
         return {"frames_detected": self.frames, "head_version": self.head_version,
                 "head_applied_at": self.head_applied_at, "heads_applied": self.heads_applied,
-                "heads_rejected": self.heads_rejected, "bad_messages": self.bad.total, "model_id": self.model_id,
+                "heads_rejected": self.heads_rejected, "proposals": self.proposals, "bad_messages": self.bad.total, "model_id": self.model_id,
                 **{f"bad_{k}": v for k, v in self.bad.counts.items()}}
 
 
@@ -133,7 +134,7 @@ def core_from_config(cfg) -> OnboardDetector:
     from services.base.trainer import DEFAULT_CHECKPOINT
 
     model = load_checkpoint(cfg["detector"]["checkpoint"] or DEFAULT_CHECKPOINT, cfg["backbone"]["weights"])
-    return OnboardDetector(model, cfg["bus"]["robot_id"], cfg["detector"]["score_thresh"])
+    return OnboardDetector(model, cfg["bus"]["robot_id"], cfg["detector"]["score_thresh"], cfg["detector"]["proposals"])
 
 
 def run(cfg, stop, core: OnboardDetector | None = None) -> int:
