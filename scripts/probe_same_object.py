@@ -38,7 +38,7 @@ import torch  # noqa: E402
 from services.base.trainer import DEFAULT_CHECKPOINT, TrainerCore  # noqa: E402
 from shared.boxes import on_instance, truth_of  # noqa: E402
 from shared.detdata import load_split  # noqa: E402
-from shared.detector import detect, last_layer, load_checkpoint  # noqa: E402
+from shared.detector import detect, last_layer, load_checkpoint, set_test_proposals  # noqa: E402
 from shared.paths import aquarium_dir  # noqa: E402
 from shared.protocol import Annotation  # noqa: E402
 from shared.replay import MissionReplay, load_dataset  # noqa: E402
@@ -72,10 +72,7 @@ def main(argv=None) -> int:
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
     dataset = args.dataset or str(aquarium_dir())
     model = load_checkpoint(DEFAULT_CHECKPOINT)
-    if args.proposals:
-        rpn = model.rpn
-        rpn._post_nms_top_n["testing"] = args.proposals
-        rpn._pre_nms_top_n["testing"] = max(rpn._pre_nms_top_n["testing"], 2 * args.proposals)
+    set_test_proposals(model, args.proposals)
     base_layer = copy.deepcopy(last_layer(model))
     replay = MissionReplay(load_dataset(dataset), size=(320, 320), seed=args.seed, boring_classes=("fish",))
     moves: dict[tuple[int, str], list] = {}
