@@ -35,17 +35,20 @@ class Service:
     """``python -m services.cli ARGS`` with its output captured (``.output``) for assertions.
 
     ``prefix`` runs it under another command (``ip netns exec NS``): the process then gets its own
-    session so a stop signals the whole group. ``log_path`` also appends the output to a file.
+    session so a stop signals the whole group; so does ``new_session`` (a stop is then what a
+    terminal's Ctrl-C does: the signal reaches every process of the group). ``log_path`` also
+    appends the output to a file.
     """
 
     wait_timeout = 30.0
 
     def __init__(self, name: str, args: list[str], env: dict | None = None, cwd: Path | None = None,
-                 module: str = "services.cli", prefix: list[str] | None = None, log_path: Path | None = None):
+                 module: str = "services.cli", prefix: list[str] | None = None, log_path: Path | None = None,
+                 new_session: bool = False):
         self.name = name
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                     **(env or {})}
-        self.group = bool(prefix)
+        self.group = bool(prefix) or new_session
         self.proc = subprocess.Popen([*(prefix or []), sys.executable, "-m", module, *args], cwd=cwd or REPO,
                                      env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      start_new_session=self.group)
