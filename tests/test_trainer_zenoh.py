@@ -122,7 +122,8 @@ def test_annotation_to_robot_detection_with_restarts(router, images, tmp_path):
         trainer.close()
         trainer = Running(run_trainer, cfg, trainer_core())
         assert wait_until(lambda: trainer.core.annotations == len(shots), 30)
-        assert trainer.core.version > v_before
+        # the replayed pool's head goes out after trainer.first_head_iters steps, as a new version
+        assert wait_until(lambda: trainer.core.version > v_before, 20)
         assert trainer.core.shots[NOVEL] == sum(im.labels.count(NOVEL) for im in shots)
         assert wait_until(lambda: robot.core.head_version == trainer.core.version, 20)
         # heads on the wire are valid and small; versions are increasing
@@ -161,6 +162,36 @@ def test_annotation_to_robot_detection_with_restarts(router, images, tmp_path):
         trainer.close()
         for s in subs:
             s.undeclare()
+        probe.close()
+
+
+@pytest.mark.parametrize("warmup", [0, 150])
+def test_a_new_class_first_head_comes_after_the_warmup_steps(router, images, tmp_path, warmup):
+    """The bare imprint fires on about half the frames without the class (docs/detector.md), so
+    by default a head with a new class goes out only after ``trainer.first_head_iters`` steps."""
+    shots, _ = images
+    cfg = load_config(env={}).override({("zenoh", "connect"): [router], ("runtime", "state_dir"): str(tmp_path),
+                                        ("trainer", "head_period_s"): 60.0, ("trainer", "first_head_iters"): warmup})
+    probe = open_session(cfg["zenoh"])
+    heads = Mailbox()
+    sub = subscribe(probe, KEYS.head(), heads)
+    core = TrainerCore(load_checkpoint(CKPT), tmp_path / "trainer", aquarium_dir(), idle_after_iters=2000)
+    trainer = Running(run_trainer, cfg, core)
+    try:
+        time.sleep(1.0)
+        put(probe, KEYS.annotation(), annotation(shots[0], 0).encode(), "control")
+        got = []
+        assert wait_until(lambda: got.extend(decode(HeadUpdate, p) for _, p in heads.drain()) or got, 20), \
+            "no head after the annotation"
+        first = got[0]
+        assert first.version == 1 and NOVEL in first.slot_names
+        if warmup:
+            assert first.iteration == warmup    # exactly the warm-up, then out (head_period_s is 60 s)
+        else:
+            assert first.iteration == 0         # the bare imprint, at once
+    finally:
+        trainer.close()
+        sub.undeclare()
         probe.close()
 
 

@@ -1,10 +1,11 @@
 """``airint base trainer``: learn the operator's classes from their boxes and push the head to robots.
 
 An annotation on ``{p}/base/annotation`` is applied once (by id): its image's frozen-part outputs
-are cached, a class never seen before is imprinted at once and the head published at once
-(instant class); then the last layer is fine-tuned on the pool (weighted mixture: annotated
-images ``r`` times as often as the base K-shot images) and published every ``head_period_s``
-while it changes. The head key is also a queryable, so a robot that (re)starts pulls the latest.
+are cached, a class never seen before is imprinted at once, and the head goes out after
+``trainer.first_head_iters`` fine-tuning steps (about 0.4 s; the bare imprint fires on half the
+frames without the class); then the last layer is fine-tuned on the pool (weighted mixture:
+annotated images ``r`` times as often as the base K-shot images) and published every
+``head_period_s`` while it changes. The head key is also a queryable, so a robot that (re)starts pulls the latest.
 The pool is durable: annotations are kept in ``{state_dir}/trainer/``, together with the head
 version, and replayed on restart (the UI also re-sends stored annotations when our liveliness
 token appears; ids make that harmless).
@@ -154,11 +155,11 @@ class TrainerCore:
     def wants_training(self) -> bool:
         return bool(self.sampler.novel) and self.iters_since_change < self.idle_after_iters
 
-    def train(self, seconds: float = 0.1) -> int:
-        """Fine-tune for about ``seconds``; returns iterations done."""
+    def train(self, seconds: float = 0.1, max_iters: int | None = None) -> int:
+        """Fine-tune for about ``seconds`` (at most ``max_iters`` steps); returns iterations done."""
         n, end = 0, time.perf_counter() + seconds
         self.state = "training"
-        while time.perf_counter() < end and self.wants_training():
+        while time.perf_counter() < end and self.wants_training() and (max_iters is None or n < max_iters):
             self.ft.step(self.sampler.sample(self.batch))
             self.iters_since_change += 1
             self.changed_since_publish = True
@@ -221,10 +222,19 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
     latest = {"head": None}
     if core.state_dir and (core.state_dir / "head.msgpack").exists() and core.version:
         latest["head"] = (core.state_dir / "head.msgpack").read_bytes()
+    warmup = max(0, int(t["first_head_iters"]))
+    # A class's bare imprint fires on about half the frames without it; a few fine-tuning steps
+    # against the pool's background take that away (docs/detector.md, "The first head"). So a
+    # head with a new class goes out after ``warmup`` iterations, not at once; until then the
+    # robots keep the head they have (and a query gets the last one published).
+    first_head_at: int | None = None   # fine-tuning iteration at which the pending head goes out
     restored = core.restore()
     if restored:
-        latest["head"] = core.next_head()
         log.info("restored %d annotations; head version %d", restored, core.version)
+        if warmup and core.wants_training():
+            first_head_at = core.ft.iteration + warmup
+        else:
+            latest["head"] = core.next_head()
     annotations = Mailbox()
 
     def on_query(query: zenoh.Query) -> None:  # reply with bytes we already hold: never blocks
@@ -243,18 +253,30 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
         meter, last_pub, last_status = RateMeter(), time.monotonic(), 0.0
         while not stop.is_set():
             for key, payload in annotations.drain():
-                if core.on_annotation(key, payload):  # a new class: publish its imprinted head at once
-                    latest["head"] = core.next_head()
-                    head_pub.put(latest["head"])
-                    last_pub = time.monotonic()
-                    log.info("head v%d published (imprint)", core.version)
+                if core.on_annotation(key, payload):  # a new class: its first head goes out soon
+                    if warmup and core.wants_training():
+                        first_head_at = core.ft.iteration + warmup
+                    else:
+                        latest["head"] = core.next_head()
+                        head_pub.put(latest["head"])
+                        last_pub = time.monotonic()
+                        log.info("head v%d published (imprint)", core.version)
             if core.wants_training():
-                for _ in range(core.train(0.1)):
+                left = None if first_head_at is None else max(1, first_head_at - core.ft.iteration)
+                for _ in range(core.train(0.1, left)):
                     meter.tick()
             else:
                 annotations.wait(0.1)
             now = time.monotonic()
-            if core.changed_since_publish and now - last_pub >= t["head_period_s"]:
+            if first_head_at is not None and (core.ft.iteration >= first_head_at or not core.wants_training()):
+                steps = warmup - (first_head_at - core.ft.iteration)
+                first_head_at = None
+                latest["head"] = core.next_head()
+                head_pub.put(latest["head"])
+                last_pub = now
+                log.info("head v%d published (new class, %d iterations after its imprint; loss %.3f)",
+                         core.version, steps, core.ft.last_loss)
+            elif core.changed_since_publish and first_head_at is None and now - last_pub >= t["head_period_s"]:
                 latest["head"] = core.next_head()
                 head_pub.put(latest["head"])
                 last_pub = now
