@@ -98,6 +98,10 @@ def write_markdown(results: dict, path: Path) -> None:
                   "| annotation -> robot-side box of the new class on one of its instances (IoU >= 0.5), s "
                   f"(first box of it anywhere; head on the robot) | {_seconds(d['annotation_to_detection_s'])} "
                   f"({_seconds(d.get('annotation_to_any_box_s'))}; {d['annotation_to_robot_head_s']:.2f}) | <= 15 |",
+                  *([f"| the same with the bare imprint as the first head (trainer.first_head_iters = 0; it also "
+                     f"boxes about half the frames without the class, docs/detector.md) | "
+                     f"{_seconds(b['annotation_to_detection_s'])} ({_seconds(b['annotation_to_any_box_s'])}; "
+                     f"{b['annotation_to_robot_head_s']:.2f}) | |"] if (b := d.get("bare_imprint")) else []),
                   f"| head payload bytes (now / 20 classes) | {d['head_payload_bytes']} / "
                   f"{d['head_payload_bytes_20_classes']} | <= 1 MB |"]
     path.write_text("\n".join(lines) + "\n")

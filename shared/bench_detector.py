@@ -75,10 +75,10 @@ def bench_finetune(model, images, steps: int = 200) -> tuple[float, float]:
     return cached, full
 
 
-def bench_annotation_to_detection(timeout: float = 60.0) -> tuple[float, int, float]:
+def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int | None = None) -> tuple[float, int, float]:
     """Seconds from an annotation's put to the first robot box of its class on one of its instances
     (IoU >= 0.5; NaN if none within ``timeout``), to its first box anywhere, and to the head on the
-    robot; and the head's bytes."""
+    robot; and the head's bytes. ``first_head_iters``: the trainer's warm-up (default: the config's)."""
     from shared.bus import Mailbox, open_session, put, subscribe
     from shared.config import load_config
     from shared.detector import load_checkpoint, read_bgr
@@ -100,6 +100,8 @@ def bench_annotation_to_detection(timeout: float = 60.0) -> tuple[float, int, fl
     tmp = tempfile.mkdtemp(prefix="airint-bench-")
     cfg = base_cfg.override({("zenoh", "connect"): [endpoint], ("bus", "robot_id"): "benchbot",
                              ("runtime", "state_dir"): tmp, ("detector", "score_thresh"): 0.3})
+    if first_head_iters is not None:
+        cfg = cfg.override({("trainer", "first_head_iters"): int(first_head_iters)})
     keys = Keys(cfg["bus"]["prefix"])
     trainer = TrainerCore(load_checkpoint(CHECKPOINT), Path(tmp) / "trainer", aquarium_dir(), idle_after_iters=500)
     robot = OnboardDetector(load_checkpoint(CHECKPOINT), "benchbot", 0.3)
@@ -182,6 +184,12 @@ def bench_detector(quick: bool = False) -> dict:
         out["annotation_to_any_box_s"] = None if np.isnan(any_box) else round(any_box, 2)
         out["annotation_to_robot_head_s"] = round(t_head, 2)
         out["head_payload_bytes"] = head_bytes
+        # the same with the bare imprint as the first head (trainer.first_head_iters = 0, the
+        # behaviour before 2026-12-16): faster boxes, and boxes on half the frames without the class
+        latency, any_box, _, t_head = bench_annotation_to_detection(first_head_iters=0)
+        out["bare_imprint"] = {"annotation_to_detection_s": None if np.isnan(latency) else round(latency, 2),
+                               "annotation_to_any_box_s": None if np.isnan(any_box) else round(any_box, 2),
+                               "annotation_to_robot_head_s": round(t_head, 2)}
         p20 = CosineBoxPredictor(model.config.representation_size, [f"c{i}" for i in range(20)], novel_capacity=0)
         out["head_payload_bytes_20_classes"] = len(head_message(p20, 1, "0123456789abcdef").encode())
         return out

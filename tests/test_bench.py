@@ -24,3 +24,22 @@ def test_default_mission_figures_and_table(tmp_path):
     text = (tmp_path / "README.md").read_text()
     assert f"default mission ({mi['frames']} frames" in text and "detector | skipped: no checkpoint" in text
     assert ("AUC-OP delta 1 / 2 / 4" in text) == bool(mi["interesting"])
+
+
+def test_detector_rows_name_the_bare_imprint_beside_the_default(tmp_path):
+    det = {"input_size": 320, "threads": 1, "detector_fps_320_1thread": 8.5, "finetune_it_per_s": 250.0,
+           "full_forward_it_per_s": 2.2, "annotation_to_detection_s": None, "annotation_to_any_box_s": 1.2,
+           "annotation_to_robot_head_s": 0.8, "head_payload_bytes": 77000, "head_payload_bytes_20_classes": 108000,
+           "bare_imprint": {"annotation_to_detection_s": 1.01, "annotation_to_any_box_s": 0.81,
+                            "annotation_to_robot_head_s": 0.4}}
+    results = {"machine": {"processor": "x", "cpus": 2, "torch": "t", "torch_threads": 1, "date": "d"},
+               "filter": {"input_size": 320, "memory_size": 100, "frames_per_s": 20.0, "target_frames_per_s": 20,
+                          "backbone_ms_median": 36.0, "memory_ms_median": 7.0, "memory_to_backbone": 0.19,
+                          "feature_shape": [320, 10, 10]},
+               "memory": {}, "mission": {}, "detector": det}
+    write_markdown(results, tmp_path / "README.md")
+    rows = [r for r in (tmp_path / "README.md").read_text().splitlines() if "annotation -> robot-side box" in r
+            or "bare imprint" in r]
+    assert len(rows) == 2
+    assert "| none in 60 s (1.20; 0.80) | <= 15 |" in rows[0]
+    assert "first_head_iters = 0" in rows[1] and "| 1.01 (0.81; 0.40) |" in rows[1]
