@@ -5,10 +5,10 @@ are cached, a class never seen before is imprinted at once, and the head goes ou
 ``trainer.first_head_iters`` fine-tuning steps (about 0.4 s; the bare imprint fires on half the
 frames without the class); then the last layer is fine-tuned on the pool (weighted mixture:
 annotated images ``r`` times as often as the base K-shot images) and published every
-``head_period_s`` while it changes. The head key is also a queryable, so a robot that (re)starts pulls the latest.
-The pool is durable: annotations are kept in ``{state_dir}/trainer/``, together with the head
-version, and replayed on restart (the UI also re-sends stored annotations when our liveliness
-token appears; ids make that harmless).
+``head_period_s`` while it changes. The head key is also a queryable, so a robot that
+(re)starts pulls the latest. The pool is durable: annotations are kept in
+``{state_dir}/trainer/``, together with the head version, and replayed on restart (the UI also
+re-sends stored annotations when our liveliness token appears; ids make that harmless).
 """
 from __future__ import annotations
 
