@@ -383,7 +383,7 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     assert trainer.wait_for_output("listening on", 180), trainer.output
     assert annotate(w, scenes[2], "anchor", "a-anchor")
     t_restart = time.time()
-    assert wait_for(lambda: "published (imprint)" in trainer.output, 90), trainer.output[-2000:]
+    assert wait_for(lambda: "published (new class" in trainer.output, 90), trainer.output[-2000:]  # its first head
     target = max(versions(w)[0], before_kill[0] + 1)
     after_ok = wait_for(lambda: versions(w)[1] >= target, 60)
     t_after = time.time()
