@@ -161,6 +161,14 @@ def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int |
     return latency, any_box, head_bytes, t_head
 
 
+def _delays(latency: float, any_box: float, t_head: float) -> dict:
+    """bench_annotation_to_detection's seconds as results.json keeps them (None: no such box in 60 s)."""
+    def s(v):
+        return None if np.isnan(v) else round(v, 2)
+    return {"annotation_to_detection_s": s(latency), "annotation_to_any_box_s": s(any_box),
+            "annotation_to_robot_head_s": round(t_head, 2)}
+
+
 def bench_detector(quick: bool = False) -> dict:
     """All detector figures (1 torch thread). Missing checkpoint or data set: ``{"skipped": why}``."""
     from shared.detector import CosineBoxPredictor, load_checkpoint
@@ -179,17 +187,12 @@ def bench_detector(quick: bool = False) -> dict:
         out["finetune_it_per_s"] = round(cached, 1)
         out["full_forward_it_per_s"] = round(full, 2)
         latency, any_box, head_bytes, t_head = bench_annotation_to_detection()
-        # None: no such box within the timeout (60 s)
-        out["annotation_to_detection_s"] = None if np.isnan(latency) else round(latency, 2)
-        out["annotation_to_any_box_s"] = None if np.isnan(any_box) else round(any_box, 2)
-        out["annotation_to_robot_head_s"] = round(t_head, 2)
+        out.update(_delays(latency, any_box, t_head))
         out["head_payload_bytes"] = head_bytes
         # the same with the bare imprint as the first head (trainer.first_head_iters = 0, the
         # behaviour before 2026-12-16): faster boxes, and boxes on half the frames without the class
         latency, any_box, _, t_head = bench_annotation_to_detection(first_head_iters=0)
-        out["bare_imprint"] = {"annotation_to_detection_s": None if np.isnan(latency) else round(latency, 2),
-                               "annotation_to_any_box_s": None if np.isnan(any_box) else round(any_box, 2),
-                               "annotation_to_robot_head_s": round(t_head, 2)}
+        out["bare_imprint"] = _delays(latency, any_box, t_head)
         p20 = CosineBoxPredictor(model.config.representation_size, [f"c{i}" for i in range(20)], novel_capacity=0)
         out["head_payload_bytes_20_classes"] = len(head_message(p20, 1, "0123456789abcdef").encode())
         return out

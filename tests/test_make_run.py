@@ -8,12 +8,12 @@ from __future__ import annotations
 import json
 import os
 import signal
-import time
 import urllib.request
 from pathlib import Path
 
 import pytest
 
+from shared.bus import wait_until
 from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.zenoh]
@@ -53,16 +53,6 @@ def scenes(port: int) -> set[tuple[str, int]] | None:
             return {(s["robot"], s["seq"]) for s in json.load(r)["scenes"]}
     except OSError:
         return None
-
-
-def wait_for(fn, timeout: float, every: float = 0.5):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = fn()
-        if got:
-            return got
-        time.sleep(every)
-    return fn()
 
 
 def descendants(pid: int) -> set[int]:
@@ -119,10 +109,10 @@ def test_run_serves_the_page_stops_on_ctrl_c_and_resumes(tmp_path):
     run = start(cfg)
     try:
         assert "the robot-base link is emulated" in run.output
-        assert wait_for(lambda: scenes(port) is not None, 60), run.output[-3000:]
+        assert wait_until(lambda: scenes(port) is not None, 60, 0.5), run.output[-3000:]
         # the default replay plays and its scenes cross the emulated link into the base store
-        first = wait_for(lambda: scenes(port), 150)
-        assert first, "no scene reached the page in 150 s:\n" + run.output[-4000:]
+        assert wait_until(lambda: scenes(port), 150, 0.5), "no scene reached the page in 150 s:\n" + run.output[-4000:]
+        first = scenes(port)
         children = descendants(run.proc.pid)
         assert len(children) >= len(SERVICES), (children, run.output[-2000:])
         for name in SERVICES:
@@ -135,14 +125,15 @@ def test_run_serves_the_page_stops_on_ctrl_c_and_resumes(tmp_path):
         assert f"[{name}] " in run.output, name
     assert not [p for p in children if running(p)], "orphans: " + str([p for p in children if running(p)])
     assert not with_config(cfg)
-    if shm_before or os.path.isdir("/dev/shm"):
+    if os.path.isdir("/dev/shm"):
         assert set(os.listdir("/dev/shm")) - shm_before == set(), "shared-memory files left behind"
 
     # a second run resumes the stored state: the first run's scenes are on the page at once
     run = start(cfg)
     try:
-        again = wait_for(lambda: scenes(port), 60)
-        assert again and first <= again, (first, again)
+        assert wait_until(lambda: scenes(port), 60, 0.5), run.output[-3000:]
+        again = scenes(port)
+        assert first <= again, (first, again)
     finally:
         assert ctrl_c(run) == 0, run.output[-3000:]
 
@@ -150,8 +141,7 @@ def test_run_serves_the_page_stops_on_ctrl_c_and_resumes(tmp_path):
     # (a fresh outbox numbers its scenes from the clock, above every earlier id)
     run = start(cfg, "--fresh")
     try:
-        listed = wait_for(lambda: scenes(port) is not None, 60)
-        assert listed, run.output[-3000:]
+        assert wait_until(lambda: scenes(port) is not None, 60, 0.5), run.output[-3000:]
         assert not (scenes(port) & again), "a scene of the earlier runs survived --fresh"
     finally:
         assert ctrl_c(run) == 0, run.output[-3000:]

@@ -227,14 +227,17 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
     # against the pool's background take that away (docs/detector.md, "The first head"). So a
     # head with a new class goes out after ``warmup`` iterations, not at once; until then the
     # robots keep the head they have (and a query gets the last one published).
-    first_head_at: int | None = None   # fine-tuning iteration at which the pending head goes out
+    def first_head_due() -> int | None:
+        """The fine-tuning iteration at which a head with a new class goes out; None: at once."""
+        return core.ft.iteration + warmup if warmup and core.wants_training() else None
+
+    first_head_at: int | None = None   # the pending head's iteration (first_head_due)
     restored = core.restore()
     if restored:
         log.info("restored %d annotations; head version %d", restored, core.version)
-        if warmup and core.wants_training():
-            first_head_at = core.ft.iteration + warmup
-        else:
-            latest["head"] = core.next_head()
+        first_head_at = first_head_due()
+        if first_head_at is None:
+            latest["head"] = core.next_head()  # put once the session is open
     annotations = Mailbox()
 
     def on_query(query: zenoh.Query) -> None:  # reply with bytes we already hold: never blocks
@@ -251,16 +254,20 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
             head_pub.put(latest["head"])
         log.info("model %s; listening on %s; head on %s", core.model_id, keys.annotation(), keys.head())
         meter, last_pub, last_status = RateMeter(), time.monotonic(), 0.0
+
+        def publish(why: str) -> None:
+            nonlocal last_pub
+            latest["head"] = core.next_head()
+            head_pub.put(latest["head"])
+            last_pub = time.monotonic()
+            log.info("head v%d published (%s)", core.version, why)
+
         while not stop.is_set():
             for key, payload in annotations.drain():
                 if core.on_annotation(key, payload):  # a new class: its first head goes out soon
-                    if warmup and core.wants_training():
-                        first_head_at = core.ft.iteration + warmup
-                    else:
-                        latest["head"] = core.next_head()
-                        head_pub.put(latest["head"])
-                        last_pub = time.monotonic()
-                        log.info("head v%d published (imprint)", core.version)
+                    first_head_at = first_head_due()
+                    if first_head_at is None:
+                        publish("imprint")
             if core.wants_training():
                 left = None if first_head_at is None else max(1, first_head_at - core.ft.iteration)
                 for _ in range(core.train(0.1, left)):
@@ -271,17 +278,9 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
             if first_head_at is not None and (core.ft.iteration >= first_head_at or not core.wants_training()):
                 steps = warmup - (first_head_at - core.ft.iteration)
                 first_head_at = None
-                latest["head"] = core.next_head()
-                head_pub.put(latest["head"])
-                last_pub = now
-                log.info("head v%d published (new class, %d iterations after its imprint; loss %.3f)",
-                         core.version, steps, core.ft.last_loss)
+                publish(f"new class, {steps} iterations after its imprint; loss {core.ft.last_loss:.3f}")
             elif core.changed_since_publish and first_head_at is None and now - last_pub >= t["head_period_s"]:
-                latest["head"] = core.next_head()
-                head_pub.put(latest["head"])
-                last_pub = now
-                log.info("head v%d published (iteration %d, loss %.3f)", core.version, core.ft.iteration,
-                         core.ft.last_loss)
+                publish(f"iteration {core.ft.iteration}, loss {core.ft.last_loss:.3f}")
             if now - last_status >= t["status_period_s"]:
                 status_pub.put(core.status(meter.rate()).encode())
                 last_status = now
