@@ -16,6 +16,9 @@ def add_train_base_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default=None, help="YOLO directory or COCO JSON (default: the aquarium set)")
     p.add_argument("--base", default=DEFAULT_BASE, help="comma-separated base classes")
     p.add_argument("--train-splits", default="train", help="splits to train on, comma-separated")
+    p.add_argument("--other-images", choices=("background", "drop"), default="background",
+                   help="training photos showing a class that is not a base class: keep them with those boxes "
+                        "removed (background: the heads learn such objects as background), or leave them out (drop)")
     p.add_argument("--eval-splits", default="valid,test", help="splits to evaluate base AP on, comma-separated")
     p.add_argument("--iters", type=int, default=3000, help="training iterations")
     p.add_argument("--batch", type=int, default=8, help="images per minibatch")

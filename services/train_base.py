@@ -9,7 +9,9 @@ Two stages, each on cached features (the CPU cannot afford whole forward passes 
    MobileNetV2 stage (blocks 14-18) trains with the heads, starting from stage 1's model. Those
    blocks then go into the checkpoint. Base AP50 7.3 -> 12.0 (docs/detector.md).
 
-Boxes of classes that are not base classes are removed; their images stay, as background.
+Boxes of classes that are not base classes are removed; their images stay, as background, or
+with ``--other-images drop`` are left out (docs/detector.md, "Base training without the new
+classes' photos").
 """
 from __future__ import annotations
 
@@ -36,6 +38,26 @@ from shared.paths import aquarium_dir
 
 log = logging.getLogger("airint.train_base")
 
+
+
+def training_photos(dataset: str, splits: list[str], base: list[str], other_images: str = "background"):
+    """The base-training photos with the base classes' boxes only, and the data set's class names.
+
+    ``other_images="background"`` keeps a photo showing another class, with those boxes removed,
+    so the RPN and the box head learn such objects as background; ``"drop"`` leaves it out,
+    so the classes an operator may teach later are not trained into the background
+    (docs/detector.md, "Base training without the new classes' photos").
+    """
+    if other_images not in ("background", "drop"):
+        raise ValueError(f"other_images must be 'background' or 'drop', not {other_images!r}")
+    photos, names = load_split(dataset, splits, keep=base)
+    if other_images == "drop":
+        everything, _ = load_split(dataset, splits)
+        shows_other = {im.path for im in everything if set(im.labels) - set(base)}
+        photos = [im for im in photos if im.path not in shows_other]
+        log.info("--other-images drop: %d training photos show a class outside %s and are left out",
+                 len(shows_other), base)
+    return photos, names
 
 
 def build_feature_cache(model, images, flip: bool = True, log_file=None, upto: int | None = None):
@@ -86,7 +108,7 @@ def train(args) -> dict:
     base = [c.strip() for c in args.base.split(",") if c.strip()]
     dataset = args.dataset or str(aquarium_dir())
     log_file = open(args.log_file, "a") if args.log_file else None
-    train_imgs, all_names = load_split(dataset, args.train_splits.split(","), keep=base)
+    train_imgs, all_names = training_photos(dataset, args.train_splits.split(","), base, args.other_images)
     if args.max_images:
         train_imgs = train_imgs[: args.max_images]
     if args.tune_from and not args.init:
@@ -196,13 +218,17 @@ def train(args) -> dict:
               "joint": bool(args.joint), "reduce": args.reduce,
               "pca_variance_kept": None if pca_kept is None else round(pca_kept, 3), "input_size": S, "seed": args.seed, "threads": args.threads,
               "cache_seconds": round(t_cache, 1), "train_seconds": round(t_train, 1), "final_loss": ema,
-              "schedule": args.schedule, "tune_from": args.tune_from}
+              "schedule": args.schedule, "tune_from": args.tune_from,
+              "other_images": args.other_images, "other_classes": sorted(set(all_names) - set(base))}
     if args.init:
         # the first stage's record, so the card and the checkpoint describe the whole recipe
         result["stage1"] = {k: v for k, v in getattr(model, "meta", {}).items() if k != "stage1"}
         result["stage1"]["sha256"] = hashlib.sha256(Path(args.init).read_bytes()).hexdigest()
         result["reduce"] = result["stage1"].get("reduce", args.reduce)
         result["pca_variance_kept"] = result["stage1"].get("pca_variance_kept")
+        if result["stage1"].get("other_images", "background") != args.other_images:
+            log.warning("the first stage ran with --other-images %s, this one with %s",
+                        result["stage1"].get("other_images", "background"), args.other_images)
     if not args.no_eval:
         eval_imgs, _ = load_split(dataset, args.eval_splits.split(","), keep=base)
         if args.max_images:
@@ -224,11 +250,13 @@ def train(args) -> dict:
 
 
 def stage_command(r: dict) -> str:
+    drop = " --other-images drop" if r.get("other_images") == "drop" else ""
     if r.get("tune_from"):
         return (f"airint train-base --init STAGE1.pt --tune-from {r['tune_from']} --schedule {r['schedule']} "
-                f"--iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']} --threads {r['threads']}")
+                f"--iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']}{drop} "
+                f"--threads {r['threads']}")
     return (f"airint train-base --iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']} "
-            f"--reduce {r['reduce']}{' --joint' if r.get('joint') else ''} --threads {r['threads']}")
+            f"--reduce {r['reduce']}{' --joint' if r.get('joint') else ''}{drop} --threads {r['threads']}")
 
 
 def frozen_stage_text(r: dict) -> str:
@@ -260,17 +288,23 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
             f"     ({r['schedule']} schedule), weight decay 1e-4, BatchNorm statistics kept; the inputs of block\n"
             f"     {r['tune_from']} cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s). "
             f"The tuned blocks are in\n     this file ({'fp16'}); the earlier ones are the ImageNet weights.")
-        reproduce = (f"`make base-model` (= `{stage_command(s1)} --out STAGE1.pt`, then\n"
-                     f"`{stage_command(r)}`)")
+        reproduce = (f"`{stage_command(s1)} --out STAGE1.pt`, then\n`{stage_command(r)}`")
+        if r.get("other_images", "background") == "background":  # the Makefile's recipe
+            reproduce = f"`make base-model` (= {reproduce})"
         frozen_text = (f"(blocks 0-{r['tune_from'] - 1} frozen, not in this file: fetched at setup by `make setup`; "
                        f"blocks {r['tune_from']}-18 tuned)")
     else:
         schedule_text = frozen_stage_text(r)
-        reproduce = f"`make base-model` (= `{stage_command(r)}`)"
+        reproduce = f"`{stage_command(r)}`"
         frozen_text = "(frozen, not in this file: fetched at setup by `make setup`)"
     cfg = DetectorConfig()
     skip_text = (f" with block {cfg.skip_block - 1}'s output (96 ch) joined to the last map (1280 ch)"
                  if cfg.skip_block else "")
+    others = ", ".join(r.get("other_classes") or []) or "none"
+    if r.get("other_images") == "drop":
+        other_text = f"Photos showing any other class ({others}) were left out (`--other-images drop`)."
+    else:
+        other_text = f"Boxes of every other class ({others}) were removed; their images stay as background."
     rows = "\n".join(f"| {c} | {v['AP']:.1f} | {v['AP50']:.1f} |" for c, v in ap.get("per_class", {}).items())
     text = f"""# Base detector: `{ckpt.name}`
 
@@ -283,7 +317,7 @@ Stored in fp16; loaded as fp32 by `shared.detector.load_checkpoint`.
 
 - **Data**: `{Path(r['dataset']).name}` (Roboflow Aquarium Combined, CC BY 4.0, downscaled to 512 px),
   split `{args.train_splits}`: {r['train_images']} images, {r['train_boxes']} boxes of the base classes.
-  Boxes of every other class (puffin, starfish, stingray) were removed; their images stay as background.
+  {other_text}
 - **Base classes** (slot order): {', '.join(r['base_classes'])}
 - **Schedule**: {schedule_text}
 - **Base AP** (pycocotools, COCO AP 0.5:0.95 / AP50, on `{r.get('eval_splits', '-')}`, {r.get('eval_images', 0)} images):

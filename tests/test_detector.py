@@ -166,6 +166,35 @@ def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
     assert "two stages" in card2 and hashlib.sha256(out.read_bytes()).hexdigest()[:16] in card2
     with pytest.raises(SystemExit, match="--init"):
         train_base(["--max-images", "4", "--iters", "2", "--tune-from", "14", "--out", str(tmp_path / "x.pt")])
+    assert "their images stay as background" in card and "`make base-model`" in card2
+    # --other-images drop: the card says so and gives the commands, not the Makefile's recipe
+    assert train_base(["--max-images", "4", "--iters", "2", "--batch", "2", "--input-size", "128", "--no-eval",
+                       "--other-images", "drop", "--out", str(tmp_path / "d.pt"), "--card", str(tmp_path / "D.md")]) == 0
+    card3 = (tmp_path / "D.md").read_text()
+    assert "were left out (`--other-images drop`)" in card3 and "make base-model" not in card3
+    assert "--other-images drop" in card3
+
+
+def test_base_training_can_leave_out_the_photos_of_other_classes():
+    """--other-images drop: no training photo shows a class outside the base ones; background keeps them all."""
+    from shared.detdata import load_split
+    from shared.paths import aquarium_dir
+    from services.train_base import training_photos
+
+    if not (aquarium_dir() / "train").is_dir():
+        pytest.skip("needs the aquarium data set")
+    base = ["fish", "jellyfish", "penguin", "shark"]
+    everything, names = load_split(str(aquarium_dir()), ["train"])
+    kept, _ = training_photos(str(aquarium_dir()), ["train"], base, "background")
+    dropped, _ = training_photos(str(aquarium_dir()), ["train"], base, "drop")
+    assert len(kept) == len(everything) and all(set(im.labels) <= set(base) for im in kept)
+    showing_other = {im.path for im in everything if set(im.labels) - set(base)}
+    assert showing_other and {im.path for im in dropped} == {im.path for im in everything} - showing_other
+    # the base boxes of the photos that stay are all there
+    by_path = {im.path: im for im in everything}
+    assert all(len(im.labels) == len(by_path[im.path].labels) for im in dropped)
+    with pytest.raises(ValueError, match="other_images"):
+        training_photos(str(aquarium_dir()), ["train"], base, "keep")
 
 
 def test_robot_side_proposals_change_the_rpn_not_the_model_id():
