@@ -11,7 +11,9 @@ base checkpoint's last layer and
 2. runs the robot's detector (:func:`shared.detector.detect`, threshold 0.5) on the move's other
    frames and on every 25th frame of the replay that shows no novel class.
 
-A later frame counts as hit when a box of the class scoring at least the threshold lies on an
+It also runs the detector on the frames of the replay's *other* moves over photos of the same
+class (other objects: "later starfish scenes" in the demo), and counts such a move as hit when
+one of its frames is. A later frame counts as hit when a box of the class scoring at least the threshold lies on an
 instance of it (IoU >= 0.5); a frame without novel classes is a false alarm when any box of the
 class reaches the threshold. ``--iterations 0`` measures the imprint alone; ``--thresholds``
 gives one table row per score threshold (the robot's is 0.5, ``detector.score_thresh``).
@@ -65,13 +67,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="replay seed")
     ap.add_argument("--thresholds", type=float, nargs="+", default=[0.5], help="score thresholds to report")
     ap.add_argument("--dataset", default="", help="YOLO data set (default ../shared/data/aquarium)")
+    ap.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="base detector checkpoint")
     ap.add_argument("--proposals", type=int, default=0,
                     help="RPN proposals per frame on the robot's side (default: the checkpoint's, 150)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
     dataset = args.dataset or str(aquarium_dir())
-    model = load_checkpoint(DEFAULT_CHECKPOINT)
+    model = load_checkpoint(args.checkpoint)
     set_test_proposals(model, args.proposals)
     base_layer = copy.deepcopy(last_layer(model))
     replay = MissionReplay(load_dataset(dataset), size=(320, 320), seed=args.seed, boring_classes=("fish",))
@@ -102,21 +105,24 @@ def main(argv=None) -> int:
             core.ft.step(core.sampler.sample(core.batch))
         later = np.array([best_on_instance(model, f, cls) for f in frames[1:]])
         alarms = np.array([best_anywhere(model, f, cls) for f in without])
-        rows.append((cls, later, alarms))
+        others = np.array([max(best_on_instance(model, f, cls) for f in fs)
+                           for (seg, c), fs in sorted(moves.items()) if c == cls and seg != segment and len(fs) >= 3])
+        rows.append((cls, later, alarms, others))
         t = args.thresholds[0]
         print(f"probe: move {segment} ({cls}): {int((later >= t).sum())} of {len(later)} later frames hit at {t:g}, "
+              f"other moves of the class hit {int((others >= t).sum())} of {len(others)}, "
               f"false alarms {np.mean(alarms >= t):.0%} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     print(f"{len(rows)} camera moves over photos of {', '.join(novel)}; false alarms on {len(without)} frames "
           f"without them; {args.iterations} iterations, r = {args.ratio:g}")
-    print("| threshold | class | moves | later frames hit | moves with a hit | false alarms |")
-    print("|---:|---|---:|---:|---:|---:|")
+    print("| threshold | class | moves | later frames hit | moves with a hit | other moves of the class hit | false alarms |")
+    print("|---:|---|---:|---:|---:|---:|---:|")
     for t in args.thresholds:
         for c in novel + ["all"]:
             sel = [r for r in rows if c in ("all", r[0])]
             if sel:
                 share = np.array([np.mean(r[1] >= t) for r in sel])
                 print(f"| {t:g} | {c} | {len(sel)} | {share.mean():.0%} | {np.mean(share > 0):.0%} | "
-                      f"{np.mean([np.mean(r[2] >= t) for r in sel]):.0%} |")
+                      f"{np.mean([np.mean(r[3] >= t) for r in sel]):.0%} | {np.mean([np.mean(r[2] >= t) for r in sel]):.0%} |")
     return 0
 
 
