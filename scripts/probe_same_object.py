@@ -13,9 +13,9 @@ base checkpoint's last layer and
 
 It also runs the detector on the frames of the replay's *other* moves over photos of the same
 class (other objects: "later starfish scenes" in the demo), and counts such a move as hit when
-one of its frames is. A later frame counts as hit when a box of the class scoring at least the threshold lies on an
-instance of it (IoU >= 0.5); a frame without novel classes is a false alarm when any box of the
-class reaches the threshold. ``--iterations 0`` measures the imprint alone; ``--thresholds``
+one of its frames is. A frame counts as hit when a box of the class scoring at least the
+threshold lies on an instance of it (IoU >= 0.5); a frame without novel classes is a false
+alarm when any box of the class reaches the threshold. ``--iterations 0`` measures the imprint alone; ``--thresholds``
 gives one table row per score threshold (the robot's is 0.5, ``detector.score_thresh``).
 
     .venv/bin/python scripts/probe_same_object.py --iterations 2000

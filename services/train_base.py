@@ -111,6 +111,8 @@ def train(args) -> dict:
     train_imgs, all_names = training_photos(dataset, args.train_splits.split(","), base, args.other_images)
     if args.max_images:
         train_imgs = train_imgs[: args.max_images]
+    if not train_imgs:
+        raise SystemExit(f"no training photos in {dataset} ({args.train_splits}) with --other-images {args.other_images}")
     if args.tune_from and not args.init:
         raise SystemExit("--tune-from is a second stage: give the first stage's checkpoint with --init")
     if args.init:

@@ -184,7 +184,7 @@ def test_base_training_can_leave_out_the_photos_of_other_classes():
     if not (aquarium_dir() / "train").is_dir():
         pytest.skip("needs the aquarium data set")
     base = ["fish", "jellyfish", "penguin", "shark"]
-    everything, names = load_split(str(aquarium_dir()), ["train"])
+    everything, _ = load_split(str(aquarium_dir()), ["train"])
     kept, _ = training_photos(str(aquarium_dir()), ["train"], base, "background")
     dropped, _ = training_photos(str(aquarium_dir()), ["train"], base, "drop")
     assert len(kept) == len(everything) and all(set(im.labels) <= set(base) for im in kept)
@@ -195,6 +195,22 @@ def test_base_training_can_leave_out_the_photos_of_other_classes():
     assert all(len(im.labels) == len(by_path[im.path].labels) for im in dropped)
     with pytest.raises(ValueError, match="other_images"):
         training_photos(str(aquarium_dir()), ["train"], base, "keep")
+
+
+def test_base_training_refuses_a_data_set_with_no_photo_left(tmp_path):
+    """Every photo shows a non-base class: --other-images drop says so instead of training on nothing."""
+    import cv2
+
+    from services.train_base import main as train_base
+
+    (tmp_path / "data.yaml").write_text("names: ['crab', 'eel']\n")
+    (tmp_path / "train" / "images").mkdir(parents=True)
+    (tmp_path / "train" / "labels").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "train" / "images" / "a.jpg"), np.full((64, 64, 3), 128, np.uint8))
+    (tmp_path / "train" / "labels" / "a.txt").write_text("0 0.5 0.5 0.2 0.2\n1 0.3 0.3 0.2 0.2\n")
+    with pytest.raises(SystemExit, match="no training photos"):
+        train_base(["--dataset", str(tmp_path), "--base", "crab", "--other-images", "drop", "--out",
+                    str(tmp_path / "m.pt")])
 
 
 def test_robot_side_proposals_change_the_rpn_not_the_model_id():
