@@ -92,7 +92,10 @@ def write_markdown(results: dict, path: Path) -> None:
     if "skipped" in d:
         lines.append(f"| detector | skipped: {d['skipped']} | |")
     elif d:
-        lines += [f"| detector frames/s at {d['input_size']} px, 1 thread | {d['detector_fps_320_1thread']:.1f} | >= 8 |",
+        unfolded = d.get("detector_fps_320_1thread_unfolded")
+        lines += [f"| detector frames/s at {d['input_size']} px, 1 thread (BatchNorms folded, as on the robot; "
+                  f"not folded) | {d['detector_fps_320_1thread']:.1f}"
+                  + (f" ({unfolded:.1f})" if unfolded else "") + " | >= 8 |",
                   f"| last-layer fine-tuning it/s: cached box-head features / full forward passes | "
                   f"{d['finetune_it_per_s']:.0f} / {d['full_forward_it_per_s']:.1f} | |",
                   "| annotation -> robot-side box of the new class on one of its instances (IoU >= 0.5), s "

@@ -1,6 +1,8 @@
 """Detector benchmark figures for ``make bench``: ``bench_detector() -> dict``.
 
-* ``detector_fps_320_1thread``: onboard detector (base checkpoint) frames/s at 320 px, 1 thread;
+* ``detector_fps_320_1thread``: onboard detector (base checkpoint, BatchNorms folded as on the
+  robot) frames/s at 320 px, 1 thread; ``detector_fps_320_1thread_unfolded``: the same model
+  unfolded, measured in turns with it;
 * ``finetune_it_per_s``: last-layer iterations/s on cached box-head features (4 images x 128 RoIs);
 * ``full_forward_it_per_s``: the same step through full forward passes (what the cache saves);
 * ``annotation_to_detection_s``: an annotation put on Zenoh -> the robot's first detection of the
@@ -9,6 +11,7 @@
 """
 from __future__ import annotations
 
+import copy
 import os
 import statistics
 import threading
@@ -32,17 +35,21 @@ def _images(novel: str = "stingray"):
     return [im for im in train if novel in im.labels][:3], [im for im in valid if novel in im.labels][:6]
 
 
-def bench_fps(model, images, n: int = 30) -> float:
+def bench_fps(models, images, n: int = 30) -> list[float]:
+    """Frames/s of each model (median frame time), the models taking turns frame by frame so
+    that a machine slowing down meanwhile slows them alike."""
     from shared.detector import detect, read_bgr
 
     frames = [read_bgr(im.path) for im in images]
-    detect(model, frames[0])
-    times = []
+    for m in models:
+        detect(m, frames[0])
+    times: list[list[float]] = [[] for _ in models]
     for i in range(n):
-        t = time.perf_counter()
-        detect(model, frames[i % len(frames)])
-        times.append(time.perf_counter() - t)
-    return 1.0 / statistics.median(times)
+        for m, ts in zip(models, times):
+            t = time.perf_counter()
+            detect(m, frames[i % len(frames)])
+            ts.append(time.perf_counter() - t)
+    return [1.0 / statistics.median(ts) for ts in times]
 
 
 def bench_finetune(model, images, steps: int = 200) -> tuple[float, float]:
@@ -171,7 +178,7 @@ def _delays(latency: float, any_box: float, t_head: float) -> dict:
 
 def bench_detector(quick: bool = False) -> dict:
     """All detector figures (1 torch thread). Missing checkpoint or data set: ``{"skipped": why}``."""
-    from shared.detector import CosineBoxPredictor, load_checkpoint
+    from shared.detector import CosineBoxPredictor, fold_batchnorm, load_checkpoint
     from shared.headsync import head_message
 
     if not CHECKPOINT.exists() or not aquarium_dir().exists():
@@ -182,7 +189,12 @@ def bench_detector(quick: bool = False) -> dict:
         model = load_checkpoint(CHECKPOINT)
         shots, held = _images()
         out = {"input_size": model.config.input_size, "threads": 1}
-        out["detector_fps_320_1thread"] = round(bench_fps(model, held, 10 if quick else 30), 2)
+        # the robot's detector folds the BatchNorms into the convs (shared.detector.fold_batchnorm)
+        robot_model = copy.deepcopy(model)
+        fold_batchnorm(robot_model)
+        folded, plain = bench_fps([robot_model, model], held, 10 if quick else 30)
+        out["detector_fps_320_1thread"] = round(folded, 2)
+        out["detector_fps_320_1thread_unfolded"] = round(plain, 2)
         cached, full = bench_finetune(model, shots + held, 50 if quick else 200)
         out["finetune_it_per_s"] = round(cached, 1)
         out["full_forward_it_per_s"] = round(full, 2)

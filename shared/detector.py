@@ -348,7 +348,12 @@ def frozen_state(model: FasterRCNN) -> dict[str, torch.Tensor]:
 
 
 def model_id(model: FasterRCNN) -> str:
-    """sha256 (first 16 hex digits) of the config and every frozen tensor, in key order."""
+    """sha256 (first 16 hex digits) of the config and every frozen tensor, in key order.
+
+    A model whose BatchNorms were folded (:func:`fold_batchnorm`) keeps the id it had before.
+    """
+    if getattr(model, "folded_from_id", None):
+        return model.folded_from_id
     h = hashlib.sha256()
     h.update(repr(sorted(model.config.to_dict().items())).encode())
     for k, v in sorted(frozen_state(model).items()):
@@ -356,6 +361,35 @@ def model_id(model: FasterRCNN) -> str:
         h.update(str(tuple(v.shape)).encode())
         h.update(v.detach().to(torch.float32).contiguous().numpy().tobytes())
     return h.hexdigest()[:16]
+
+
+def fold_batchnorm(model: FasterRCNN) -> int:
+    """Fold each BatchNorm of the backbone's MobileNetV2 features into the conv before it.
+
+    For inference only (the robot's detector): the features are frozen and their BatchNorms
+    use fixed statistics, so ``conv -> BN`` is one conv with rescaled weights and a bias. The
+    detections are the same up to float rounding, and a frame takes about 6 % less time on one
+    CPU thread (`make bench`). The model keeps its model id, so heads still apply; it can no
+    longer be trained or saved. Returns the number of BatchNorms folded.
+    """
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    if getattr(model, "folded_from_id", None):
+        return 0
+    ident = model_id(model)
+    features = model.backbone.features.eval()
+    folded = 0
+    for seq in [m for m in features.modules() if isinstance(m, nn.Sequential)]:
+        kids = list(seq.children())
+        for i in range(len(kids) - 1):
+            if isinstance(kids[i], nn.Conv2d) and isinstance(kids[i + 1], nn.BatchNorm2d):
+                seq[i] = fuse_conv_bn_eval(kids[i], kids[i + 1])
+                seq[i + 1] = nn.Identity()
+                folded += 1
+    for p in features.parameters():
+        p.requires_grad_(False)
+    model.folded_from_id = ident
+    return folded
 
 
 # ---------------------------------------------------------------------------------------------
@@ -372,6 +406,8 @@ def stored_key(model: FasterRCNN, key: str) -> bool:
 
 
 def save_checkpoint(model: FasterRCNN, path: str | Path, meta: dict | None = None, dtype=torch.float16) -> Path:
+    if getattr(model, "folded_from_id", None):
+        raise ValueError("a model with folded BatchNorms (fold_batchnorm) is for inference only: save the original")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: (v.to(dtype) if v.is_floating_point() else v)

@@ -213,6 +213,45 @@ def test_base_training_refuses_a_data_set_with_no_photo_left(tmp_path):
                     str(tmp_path / "m.pt")])
 
 
+def test_folded_batchnorms_give_the_same_boxes_and_keep_the_model_id(tmp_path):
+    """The robot's detector folds the frozen features' BatchNorms into their convs: same detections
+    (to float rounding), same model id (heads trained at the base still apply), no saving."""
+    import copy
+
+    from services.robot.detector import OnboardDetector
+    from shared.detector import fold_batchnorm, save_checkpoint
+    from shared.headsync import apply_head, head_message
+
+    torch.manual_seed(0)
+    model = build_detector(["a", "b"], novel_capacity=2, config=SMALL, backbone_weights=None).eval()
+    g = torch.Generator().manual_seed(1)
+    bns = [m for m in model.backbone.features.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    with torch.no_grad():  # statistics that are not the identity, so folding has work to do
+        for bn in bns:
+            bn.running_mean.copy_(torch.randn(bn.num_features, generator=g) * 0.1)
+            bn.running_var.copy_(torch.rand(bn.num_features, generator=g) + 0.5)
+            bn.weight.copy_(torch.rand(bn.num_features, generator=g) + 0.5)
+            bn.bias.copy_(torch.randn(bn.num_features, generator=g) * 0.1)
+    img = (np.random.default_rng(0).random((96, 128, 3)) * 255).astype(np.uint8)
+    before, ident = detect(model, img, 0.0), model_id(model)
+    folded = copy.deepcopy(model)
+    assert fold_batchnorm(folded) == len(bns) > 0
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.backbone.features.modules())
+    assert fold_batchnorm(folded) == 0                      # once is enough
+    after = detect(folded, img, 0.0)
+    assert len(after) == len(before) > 0
+    for a, b in zip(before, after):
+        assert a.label == b.label and abs(a.score - b.score) < 1e-4
+        assert np.allclose(a.box, b.box, atol=1e-2)
+    assert model_id(folded) == ident
+    apply_head(folded, head_message(model.roi_heads.box_predictor, 1, ident), ident, 0)  # accepted
+    with pytest.raises(ValueError, match="inference only"):
+        save_checkpoint(folded, tmp_path / "x.pt")
+    robot = OnboardDetector(copy.deepcopy(model), "r1", 0.0)
+    assert robot.model_id == ident
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in robot.model.backbone.features.modules())
+
+
 def test_robot_side_proposals_change_the_rpn_not_the_model_id():
     from services.robot.detector import OnboardDetector
 

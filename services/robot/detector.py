@@ -16,7 +16,7 @@ import time
 import zenoh
 
 from shared.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, subscribe
-from shared.detector import detect, last_layer, load_checkpoint, model_id, set_test_proposals
+from shared.detector import detect, fold_batchnorm, last_layer, load_checkpoint, model_id, set_test_proposals
 from shared.headsync import HeadRejected, apply_head
 from shared.protocol import Detections, HeadUpdate, Keys, ProtocolError, TrainerStatus, decode
 from services.robot.camera import decode_frame
@@ -33,6 +33,9 @@ class OnboardDetector:
         self.proposals = set_test_proposals(self.model, proposals)
         self.robot = robot
         self.model_id = model_id(model)
+        # frozen features: their BatchNorms fold into the convs, about 6 % off every frame; the
+        # model id stays, so the trainer's heads still apply (shared.detector.fold_batchnorm)
+        fold_batchnorm(self.model)
         self.base_classes = set(last_layer(model).class_names)
         self.score_thresh = score_thresh
         self.head_version = 0
