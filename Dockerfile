@@ -15,6 +15,10 @@ RUN pip install --index-url "$TORCH_INDEX" torch==2.14.1 torchvision==0.29.1 \
 COPY pyproject.toml README.md ./
 COPY shared ./shared
 COPY services ./services
+COPY cli ./cli
+COPY eval ./eval
+COPY benchmarks ./benchmarks
+COPY training ./training
 COPY models ./models
 RUN pip install --no-deps -e . \
  && airint fetch-weights

@@ -5,8 +5,8 @@ is not healthy, and only the bus knows that.
 """
 from __future__ import annotations
 
-from shared.bus import open_session
-from shared.protocol import Keys
+from shared.wire.bus import open_session
+from shared.wire.protocol import Keys
 
 
 def main(cfg, service: str, timeout: float = 3.0) -> int:

@@ -1,6 +1,6 @@
 """``airint run``: the whole system on one machine, one console, Ctrl-C stops it all.
 
-Each service is its own process (``python -m services.cli ...``); their output is read line by
+Each service is its own process (``python -m cli ...``); their output is read line by
 line, echoed to this console (every service prefixes its own log lines) and appended to
 ``{state_dir}/logs/{name}.log``. On Ctrl-C/SIGTERM every child gets SIGTERM, then SIGKILL after
 a grace period, so no orphan survives.
@@ -27,7 +27,7 @@ def service_commands(config_path: str | None, cfg=None) -> list[tuple[str, list[
     Without ``cfg``: one router for everything.
     """
     opts = ["--config", config_path] if config_path else []
-    base = [sys.executable, "-m", "services.cli"] + opts
+    base = [sys.executable, "-m", "cli"] + opts
     if cfg is None or not cfg["link"]["enabled"]:
         return [
             ("router", base + ["router"]),

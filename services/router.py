@@ -1,7 +1,7 @@
 """``airint router``: a Zenoh router in a Python process (no separate zenohd needed)."""
 from __future__ import annotations
 
-from shared.bus import open_session
+from shared.wire.bus import open_session
 from services.runtime import start_service, stop_event
 
 

@@ -7,9 +7,9 @@ import signal
 import threading
 import time
 
-from shared.bus import declare_publisher
+from shared.wire.bus import declare_publisher
 from shared.logs import setup_logging
-from shared.protocol import Keys, Status
+from shared.wire.protocol import Keys, Status
 
 
 def limit_threads(n: int, uses_torch: bool = True) -> None:

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 
 from shared.config import load_config
-from shared.protocol import Annotation, Feedback, Scene
+from shared.wire.protocol import Annotation, Feedback, Scene
 
 
 def make_jpeg(width: int = 320, height: int = 240, seed: int = 0) -> bytes:

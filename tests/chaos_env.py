@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.link import LinkSettings
+from services.link.emulator import LinkSettings
 from services.link.control import LinkControl, serve_control
 from services.link.tun import BASE_IP, NetnsPair, TunForwarder
 from tests.procs import REPO, Service, free_port, merge_report
@@ -94,10 +94,10 @@ class World:
             self.fwd = TunForwarder(self.control, self.pair.robot, self.pair.base)
             self.control_addr = f"127.0.0.1:{free_port()}"
             self.server = serve_control(self.control, "127.0.0.1", int(self.control_addr.split(":")[1]))
-            self.start("base-router", "base", "services.link",
-                       ["router", "--side", "base", "--listen", BASE_ROUTER, "--link", LINK])
-            self.start("robot-router", "robot", "services.link",
-                       ["router", "--side", "robot", "--listen", ROBOT_ROUTER, "--link", LINK])
+            self.start("base-router", "base", "cli",
+                       ["link", "router", "--side", "base", "--listen", BASE_ROUTER, "--link", LINK])
+            self.start("robot-router", "robot", "cli",
+                       ["link", "router", "--side", "robot", "--listen", ROBOT_ROUTER, "--link", LINK])
             assert self.procs["robot-router"].wait_for_output("link up", 30), self.procs["robot-router"].output
         except BaseException:
             self.close()
@@ -114,25 +114,25 @@ class World:
         return p
 
     def start_filter(self, **env) -> NsProcess:
-        p = self.start("filter", "robot", "services.cli",
+        p = self.start("filter", "robot", "cli",
                        ["robot", "filter", "--robot-id", ROBOT, "--connect", ROBOT_ROUTER, "--state-dir", str(self.state),
                         "--threshold-mode", "fixed", "--threshold", "0.0"], env)
         assert p.wait_for_output("scoring frames", 120), p.output
         return p
 
     def start_camera(self, frames: Path, fps: float, loop: bool = False) -> NsProcess:
-        return self.start("camera", "robot", "services.cli",
+        return self.start("camera", "robot", "cli",
                           ["robot", "camera", "--robot-id", ROBOT, "--connect", ROBOT_ROUTER, "--source", str(frames),
                            "--fps", str(fps), "--loop" if loop else "--no-loop"])
 
     def start_inbox(self) -> NsProcess:
-        p = self.start("inbox", "base", "services.cli",
+        p = self.start("inbox", "base", "cli",
                        ["base", "inbox", "--connect", BASE_ROUTER, "--data-dir", str(self.data)])
         assert p.wait_for_output("storing scenes", 60), p.output
         return p
 
     def start_ui(self) -> NsProcess:
-        p = self.start("ui", "base", "services.cli",
+        p = self.start("ui", "base", "cli",
                        ["ui", "--connect", BASE_ROUTER, "--data-dir", str(self.data), "--port", str(UI_PORT)])
         assert wait_for(lambda: self.ui_get("/api/status") is not None, 60), p.output
         return p

@@ -8,10 +8,10 @@ import time
 
 import zenoh
 
-from shared.bus import open_session, qos_kwargs
+from shared.wire.bus import open_session, qos_kwargs
 from shared.config import load_config
-from shared.link import LinkSettings
-from shared import topology
+from services.link.emulator import LinkSettings
+from services.link import topology
 from services.link.control import LinkControl, serve_control
 from services.link.relay import Relay
 from tests.procs import free_port
@@ -81,7 +81,7 @@ class TwoRouters:
     def linked(self) -> bool:
         """The robot router has a transport to the base with at least one link (zenoh may keep a
         transport whose links are all gone; that one does not count)."""
-        from services.link.cli import link_view
+        from services.link.router import link_view
         routers, links = link_view(self.robot)
         return bool(routers and links)
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from shared.bus import open_session, qos_kwargs
+from shared.wire.bus import open_session, qos_kwargs
 from shared.config import load_config
 
 

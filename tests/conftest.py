@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 
-from shared.bus import open_session
+from shared.wire.bus import open_session
 from shared.config import load_config
 from tests.procs import free_port
 

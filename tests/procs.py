@@ -32,7 +32,7 @@ def free_port() -> int:
 
 
 class Service:
-    """``python -m services.cli ARGS`` with its output captured (``.output``) for assertions.
+    """``python -m cli ARGS`` with its output captured (``.output``) for assertions.
 
     ``prefix`` runs it under another command (``ip netns exec NS``): the process then gets its own
     session so a stop signals the whole group; so does ``new_session`` (a stop is then what a
@@ -43,7 +43,7 @@ class Service:
     wait_timeout = 30.0
 
     def __init__(self, name: str, args: list[str], env: dict | None = None, cwd: Path | None = None,
-                 module: str = "services.cli", prefix: list[str] | None = None, log_path: Path | None = None,
+                 module: str = "cli", prefix: list[str] | None = None, log_path: Path | None = None,
                  new_session: bool = False):
         self.name = name
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",

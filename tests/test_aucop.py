@@ -1,4 +1,4 @@
-"""AUC-OP (shared/aucop.py) and the ``airint eval aucop`` command (services/eval_aucop.py).
+"""AUC-OP (eval/aucop.py) and the ``airint eval aucop`` command (eval/aucop_report.py).
 
 Hand-checked cases use L = 10 frames and resolution R = 10, so window length N_i = i and
 the curve has 11 points (point 0 is always 1); AUC-OP = (number of detected points) / 11
@@ -13,7 +13,7 @@ import warnings
 import numpy as np
 import pytest
 
-from shared.aucop import (
+from eval.aucop import (
     MissingFramesWarning,
     aucop,
     evaluate_dataset,
@@ -23,7 +23,8 @@ from shared.aucop import (
     online_precision_curves,
 )
 from shared.paths import subt_dir
-from services import eval_aucop
+from cli import args as cli_args
+from eval import aucop_report as eval_aucop
 
 SUBT_SEQUENCES = [  # README order: sequence I of scores-reference/SubTF-I.txt
     "0817-ugv0-tunnel0", "0817-ugv1-tunnel0", "0818-ugv0-tunnel1", "0818-ugv1-tunnel1",
@@ -340,7 +341,7 @@ def test_subt_one_sequence_matches_brute_force():
 
 def _run_cli(argv):
     parser = argparse.ArgumentParser(prog="airint eval aucop")
-    eval_aucop.add_arguments(parser)
+    cli_args.eval_aucop(parser)
     return eval_aucop.run(parser.parse_args(argv))
 
 
@@ -413,7 +414,7 @@ def test_cli_bad_flag_value(small_files):
 
 def test_cli_help_strings():
     parser = argparse.ArgumentParser(prog="airint eval aucop")
-    eval_aucop.add_arguments(parser)
+    cli_args.eval_aucop(parser)
     for action in parser._actions:
         assert action.help, action.dest
 

@@ -7,9 +7,9 @@ import pytest
 import torch
 from torchvision.models import mobilenet_v2
 
-from shared import weights
-from shared.backbone import Backbone, preprocess
-from shared.weights import SHA256, WeightsError, convert_flat_keys, fetch_weights, load_imagenet_features, sha256_of, weights_path
+from shared.vision import weights
+from shared.vision.backbone import Backbone, preprocess
+from shared.vision.weights import SHA256, WeightsError, convert_flat_keys, fetch_weights, load_imagenet_features, sha256_of, weights_path
 
 
 def test_cached_weights_are_the_verified_file():

@@ -11,9 +11,9 @@ import pytest
 import zenoh
 from fastapi.testclient import TestClient
 
-from shared import protocol
-from shared.bus import Mailbox, open_session, put, subscribe, wait_until
-from shared.protocol import Annotation, Feedback, FeedbackAck, Keys, SceneAck, Status, decode
+from shared.wire import protocol
+from shared.wire.bus import Mailbox, open_session, put, subscribe, wait_until
+from shared.wire.protocol import Annotation, Feedback, FeedbackAck, Keys, SceneAck, Status, decode
 from services.annotator_ui.app import create_app
 from services.annotator_ui.publisher import FeedbackSync, Redelivery, ZenohPublisher
 from services.annotator_ui.routers import LiveSettings

@@ -4,7 +4,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from shared.config import load_config
-from services.bench import bench_mission, write_markdown
+from benchmarks.runner import bench_mission, write_markdown
 
 
 def test_default_mission_figures_and_table(tmp_path):

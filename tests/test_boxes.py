@@ -1,7 +1,7 @@
 """The one "box on an instance" rule that the bench, eval fsod, the mission report and the live test share."""
 import pytest
 
-from shared.boxes import ON_INSTANCE_IOU, iou, on_instance, truth_of
+from shared.detection.boxes import ON_INSTANCE_IOU, iou, on_instance, truth_of
 
 
 def test_iou_of_equal_disjoint_and_half_overlapping_boxes():

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from shared.link import LinkSettings, parse_schedule
+from services.link.emulator import LinkSettings, parse_schedule
 from services.robot.outbox import Outbox
 from tests.chaos_env import BASE_ROUTER, ROBOT, ROBOT_ROUTER, World, latency_samples, make_frames, wait_for, write_report
 from tests.chaos_helpers import percentiles
@@ -356,9 +356,9 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     w.start_inbox()
     w.start_ui()
     trainer_args = ["base", "trainer", "--connect", BASE_ROUTER, "--state-dir", str(w.tmp / "trainer-state")]
-    trainer = w.start("trainer", "base", "services.cli", trainer_args)
+    trainer = w.start("trainer", "base", "cli", trainer_args)
     w.start_filter()
-    det = w.start("detector", "robot", "services.cli",
+    det = w.start("detector", "robot", "cli",
                   ["robot", "detector", "--robot-id", ROBOT, "--connect", ROBOT_ROUTER, "--state-dir", str(w.state)])
     assert trainer.wait_for_output("listening on", 180), trainer.output
     assert det.wait_for_output("head from", 180), det.output
@@ -386,7 +386,7 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     # the trainer is killed and restarted: its version goes on, and the robot follows again
     trainer.kill()
     before_kill = versions(w)
-    trainer = w.start("trainer", "base", "services.cli", trainer_args)
+    trainer = w.start("trainer", "base", "cli", trainer_args)
     assert trainer.wait_for_output("listening on", 180), trainer.output
     assert annotate(w, scenes[2], "anchor", "a-anchor")
     t_restart = time.time()

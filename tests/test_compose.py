@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from services.cli import build_parser
+from cli.main import build_parser
 from shared.config import load_config
 
 REPO = Path(__file__).resolve().parent.parent

@@ -4,7 +4,7 @@ import argparse
 import pytest
 
 from shared.config import ConfigError, load_config
-from services.cli import build_parser, overrides
+from cli.main import build_parser, overrides
 
 
 def test_defaults_have_every_section():

@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from shared.detector import (UNUSED_LOGIT, CosineBoxPredictor, DetectorConfig, build_detector, detect,
+from shared.detection.model import (UNUSED_LOGIT, CosineBoxPredictor, DetectorConfig, build_detector, detect,
                              freeze_all_but_last_layer, last_layer, load_checkpoint, model_id, save_checkpoint)
 
 torch.set_num_threads(1)
@@ -118,7 +118,7 @@ def test_committed_checkpoint_matches_its_model_card():
     import re
 
     from shared.paths import REPO_ROOT
-    from shared.weights import weights_path
+    from shared.vision.weights import weights_path
 
     ckpt = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
     card = ckpt.parent / "MODEL_CARD.md"
@@ -138,8 +138,11 @@ def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
     import hashlib
 
     from shared.paths import aquarium_dir
-    from shared.weights import weights_path
-    from services.train_base import main as train_base
+    from shared.vision.weights import weights_path
+    from cli.main import main as airint
+
+    def train_base(argv):
+        return airint(["train-base", *argv])
 
     if not weights_path().exists() or not (aquarium_dir() / "train").is_dir():
         pytest.skip("needs the ImageNet weights (make setup) and the aquarium data set")
@@ -177,9 +180,9 @@ def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
 
 def test_base_training_can_leave_out_the_photos_of_other_classes():
     """--other-images drop: no training photo shows a class outside the base ones; background keeps them all."""
-    from shared.detdata import load_split
+    from shared.detection.data import load_split
     from shared.paths import aquarium_dir
-    from services.train_base import training_photos
+    from training.base import training_photos
 
     if not (aquarium_dir() / "train").is_dir():
         pytest.skip("needs the aquarium data set")
@@ -201,7 +204,10 @@ def test_base_training_refuses_a_data_set_with_no_photo_left(tmp_path):
     """Every photo shows a non-base class: --other-images drop says so instead of training on nothing."""
     import cv2
 
-    from services.train_base import main as train_base
+    from cli.main import main as airint
+
+    def train_base(argv):
+        return airint(["train-base", *argv])
 
     (tmp_path / "data.yaml").write_text("names: ['crab', 'eel']\n")
     (tmp_path / "train" / "images").mkdir(parents=True)
@@ -219,8 +225,8 @@ def test_folded_batchnorms_give_the_same_boxes_and_keep_the_model_id(tmp_path):
     import copy
 
     from services.robot.detector import OnboardDetector
-    from shared.detector import fold_batchnorm, save_checkpoint
-    from shared.headsync import apply_head, head_message
+    from shared.detection.model import fold_batchnorm, save_checkpoint
+    from shared.detection.headsync import apply_head, head_message
 
     torch.manual_seed(0)
     model = build_detector(["a", "b"], novel_capacity=2, config=SMALL, backbone_weights=None).eval()

@@ -9,7 +9,7 @@ import json
 import pytest
 
 from shared.paths import REPO_ROOT, aquarium_dir
-from shared.weights import weights_path
+from shared.vision.weights import weights_path
 
 CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
 
@@ -21,9 +21,10 @@ def needs_data():
 
 
 def run(*argv):
-    from services import eval_fsod
+    from cli import args as cli_args
+    from eval import fsod as eval_fsod
     p = argparse.ArgumentParser()
-    eval_fsod.add_arguments(p)
+    cli_args.eval_fsod(p)
     return eval_fsod.run(p.parse_args([str(a) for a in argv]))
 
 
@@ -76,8 +77,8 @@ def test_operating_point_counts_images_hit_and_false_alarms():
     import numpy as np
     import torch
 
-    from shared.detdata import LabelledImage
-    from services.eval_fsod import operating_point
+    from shared.detection.data import LabelledImage
+    from eval.fsod import operating_point
 
     star = LabelledImage("a.jpg", 100, 100, np.array([[10, 10, 50, 50]], np.float32), ["starfish"])
     empty = LabelledImage("b.jpg", 100, 100, np.zeros((0, 4), np.float32), [])
@@ -115,7 +116,7 @@ def test_a_checkpoint_class_given_as_novel_is_learned_again_from_its_shots(tmp_p
 def test_remove_class_frees_the_slot_for_a_new_weight():
     import torch
 
-    from shared.detector import CosineBoxPredictor
+    from shared.detection.model import CosineBoxPredictor
 
     pred = CosineBoxPredictor(16, ["a", "b"], novel_capacity=1)
     trained = pred.cls_weight.data[2].clone()

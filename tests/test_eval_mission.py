@@ -11,9 +11,9 @@ import threading
 import numpy as np
 import pytest
 
-from services.operator_sim import FewShotBudget, OperatorSim, verdict_body
-from shared.aucop import online_precision_curves
-from shared.mission_report import (analyse_run, bandwidth, dense_scores, detection_delays, markdown_tables,
+from eval.mission.operator import FewShotBudget, OperatorSim, verdict_body
+from eval.aucop import online_precision_curves
+from eval.mission.report import (analyse_run, bandwidth, dense_scores, detection_delays, markdown_tables,
                                    summary_over_seeds,
                                    mission_ground_truth, parse_scores_log, responsivity, write_report)
 from tests.procs import REPO
@@ -205,7 +205,7 @@ def test_report_of_a_synthetic_run_writes_tables_plots_and_summary(tmp_path):
 def test_quick_mission_end_to_end(tmp_path):
     out = tmp_path / "mission"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "mission", "--quick", "--k", "1",
+    proc = subprocess.run([sys.executable, "-m", "cli", "eval", "mission", "--quick", "--k", "1",
                            "--max-images", "15", "--eval-images", "12", "--out", str(out)],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=420)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -227,7 +227,7 @@ def test_quick_mission_end_to_end(tmp_path):
 
 
 def test_condensed_ap_keeps_first_last_new_classes_and_changes():
-    from shared.mission_report import condensed_ap
+    from eval.mission.report import condensed_ap
     rows = [{"t": 0, "AP50": 0.0, "classes": []}, {"t": 1, "AP50": 10.0, "classes": ["a"]},
             {"t": 2, "AP50": 10.2, "classes": ["a"]}, {"t": 3, "AP50": 12.0, "classes": ["a"]},
             {"t": 4, "AP50": 12.1, "classes": ["a"]}, {"t": 5, "AP50": 12.1, "classes": ["a"]}]

@@ -8,7 +8,7 @@ import sqlite3
 
 import pytest
 
-from shared.protocol import Feedback, FeedbackAck
+from shared.wire.protocol import Feedback, FeedbackAck
 from services.annotator_ui.publisher import publish_feedback, resend_unacked
 from services.base.store import Store
 from services.robot.feedback import FeedbackOrder

@@ -10,11 +10,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from shared.detector import CosineBoxPredictor, DetectorConfig, build_detector, detect, last_layer, model_id
-from shared.fewshot import (FineTuner, TFASampler, WeightedMixtureSampler, cache_image, full_forward_loss, imprint,
+from shared.detection.model import CosineBoxPredictor, DetectorConfig, build_detector, detect, last_layer, model_id
+from shared.detection.fewshot import (FineTuner, TFASampler, WeightedMixtureSampler, cache_image, full_forward_loss, imprint,
                             imprint_weight, k_shot_images, labels_for, last_layer_loss, sample_rois)
-from shared.headsync import HeadRejected, apply_head, head_message, predictor_from_head
-from shared.protocol import HeadUpdate, ProtocolError, decode
+from shared.detection.headsync import HeadRejected, apply_head, head_message, predictor_from_head
+from shared.wire.protocol import HeadUpdate, ProtocolError, decode
 
 torch.set_num_threads(1)
 SMALL = DetectorConfig(input_size=128, rpn_post_nms_test=50, rpn_post_nms_train=64)

@@ -5,11 +5,11 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.backbone import Backbone
+from shared.vision.backbone import Backbone
 from shared.config import load_config
-from shared.interest import InterestScorer
-from shared.memory import VisualMemory
-from shared.protocol import Feedback, FeedbackAck, Frame
+from shared.vision.interest import InterestScorer
+from shared.vision.memory import VisualMemory
+from shared.wire.protocol import Feedback, FeedbackAck, Frame
 from services.robot.filter import RobotFilter
 from services.robot.outbox import Outbox
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 from types import SimpleNamespace
 
-from shared.protocol import TrainerStatus
+from shared.wire.protocol import TrainerStatus
 from services.robot.detector import HeadFollower
 from services.runtime import Rejections
 

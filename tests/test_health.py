@@ -4,14 +4,14 @@ import sys
 
 import pytest
 
-from shared.bus import open_session
+from shared.wire.bus import open_session
 from shared.config import load_config
 
 pytestmark = pytest.mark.zenoh
 
 
 def health(endpoint, *args):
-    return subprocess.run([sys.executable, "-m", "services.cli", "health", *args, "--connect", endpoint,
+    return subprocess.run([sys.executable, "-m", "cli", "health", *args, "--connect", endpoint,
                            "--timeout", "2"], capture_output=True, text=True, timeout=60)
 
 

@@ -10,7 +10,7 @@ import time
 import msgpack
 import pytest
 
-from shared.protocol import Keys, Scene, SceneAck, Status, decode
+from shared.wire.protocol import Keys, Scene, SceneAck, Status, decode
 from services.annotator_ui.models import build_status, link_state
 from services.base.inbox import Inbox, check_scene, jpeg_size
 from services.base.store import LabeledBox, Store
@@ -210,7 +210,7 @@ def test_malformed_status_and_tokens_are_counted(store):
 
 
 def test_trainer_status_is_kept_as_the_trainer_service_of_the_base(store):
-    from shared import protocol
+    from shared.wire import protocol
 
     if not hasattr(protocol, "TrainerStatus"):
         pytest.skip("protocol without TrainerStatus")

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from shared.link import (Impairment, LinkError, LinkSettings, TokenBucket, load_schedule, parse_schedule,
+from services.link.emulator import (Impairment, LinkError, LinkSettings, TokenBucket, load_schedule, parse_schedule,
                          schedule_to_wire, settings_at)
 
 

@@ -10,8 +10,8 @@ import time
 
 import pytest
 
-from shared.bus import wait_until
-from shared.link import LinkSettings
+from shared.wire.bus import wait_until
+from services.link.emulator import LinkSettings
 from services.link.control import call
 from tests.chaos_helpers import RelayThread
 from tests.procs import REPO
@@ -173,7 +173,7 @@ def test_control_api_http(relay):
     assert st["settings"]["up"] and st["kind"] == "relay"
     st = call(relay.control_addr, "POST", "/set", {"loss_pct": 30, "delay_ms": 100, "rate_kbit": 1000})
     assert st["settings"] == {**LinkSettings().to_dict(), "loss_pct": 30.0, "delay_ms": 100.0, "rate_kbit": 1000.0}
-    from shared.link import LinkError
+    from services.link.emulator import LinkError
     with pytest.raises(LinkError, match="loss_pct"):
         call(relay.control_addr, "POST", "/set", {"loss_pct": "lots"})
     with pytest.raises(LinkError, match="unknown link setting"):
@@ -190,7 +190,7 @@ def test_control_api_http(relay):
 
 
 def airint(*args, timeout=30) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "cli", *args], cwd=REPO, capture_output=True,
                           text=True, timeout=timeout)
 
 

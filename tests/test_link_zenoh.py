@@ -9,10 +9,10 @@ import time
 
 import pytest
 
-from shared.bus import open_session, qos_kwargs, wait_until
+from shared.wire.bus import open_session, qos_kwargs, wait_until
 from shared.config import load_config
-from shared.link import LinkSettings
-from shared.topology import base_router_config, check_bands, link_endpoints, robot_router_config
+from services.link.emulator import LinkSettings
+from services.link.topology import base_router_config, check_bands, link_endpoints, robot_router_config
 from tests.chaos_helpers import TwoRouters, control_latency, link_cfg, write_link_report
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -67,7 +67,7 @@ class Counter:
         restarts, chaos scenario 4b covers it).
         """
         if not wait_until(lambda: len(self.got) > 5, timeout):
-            from services.link.cli import link_view
+            from services.link.router import link_view
             pytest.xfail(f"bare zenoh routers linked but routed nothing in {timeout:.0f} s "
                          f"(links: {sorted(b for _, b, _, _ in link_view(self.t.robot)[1])})")
 
@@ -129,7 +129,7 @@ def test_reset_cuts_and_the_link_comes_straight_back(routers):
             # The routers reconnected (above) but route nothing: the same zenoh 1.10.2 gap as after
             # a blackout (docs/link.md, "Known gaps"; seen once in a full CI run on 2026-12-16).
             # The product's robot router probes and restarts; chaos scenario 4b asserts that.
-            from services.link.cli import link_view
+            from services.link.router import link_view
             pytest.xfail("bare zenoh routers reconnected after the reset but routed nothing for 10 s "
                          f"(links: {sorted(b for _, b, _, _ in link_view(routers.robot)[1])})")
         write_link_report("relay_reset", {"messages_again_after_s": round(min(g for g in c.got if g > t + 0.2) - t, 2)})

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.bus import wait_until
+from shared.wire.bus import wait_until
 from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.zenoh]

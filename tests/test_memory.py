@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from shared.memory import (VisualMemory, attention_weights, naive_read, naive_write,
+from shared.vision.memory import (VisualMemory, attention_weights, naive_read, naive_write,
                            shift_phase_ramps)
 
 torch.set_num_threads(1)
@@ -298,7 +298,7 @@ def test_cached_norms_stay_exact_over_many_writes():
 
 
 def test_bench_memory_reports_medians_for_every_size():
-    from shared.bench_memory import bench_memory
+    from benchmarks.memory import bench_memory
 
     results = bench_memory(sizes=(3, 100), c=2, h=3, w=4, repeats=2, naive_repeats=1)
     assert set(results) == {"N=3", "N=100"}

@@ -8,7 +8,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from shared.bus import wait_until
+from shared.wire.bus import wait_until
 from tests.procs import Service, free_port
 from tests.test_robot_zenoh import frames_dir  # noqa: F401  (fixture)
 
@@ -84,9 +84,9 @@ def test_every_robot_runs_the_trainers_latest_head(zenoh_router, tmp_path):
     """One annotation at the base: both robots' detectors apply the same head versions."""
     import re
 
-    from shared.bus import open_session, put
+    from shared.wire.bus import open_session, put
     from shared.config import load_config
-    from shared.protocol import Keys
+    from shared.wire.protocol import Keys
     from tests.basestation import make_scene
 
     port = free_port()

@@ -4,7 +4,7 @@ import time
 import msgpack
 import pytest
 
-from shared.protocol import (MAX_JPEG_BYTES, MESSAGE_TYPES, Annotation, Feedback, FeedbackAck, Frame, Keys,
+from shared.wire.protocol import (MAX_JPEG_BYTES, MESSAGE_TYPES, Annotation, Feedback, FeedbackAck, Frame, Keys,
                              ProtocolError, Scene, SceneAck, Status, decode)
 
 JPEG = b"\xff\xd8\xff\xe0" + b"\0" * 16 + b"\xff\xd9"

@@ -15,9 +15,10 @@ import cv2
 import numpy as np
 import pytest
 
-from services import replay_cli
+from cli import args as cli_args
+from shared.data import export as replay_cli
 from shared.paths import aquarium_dir
-from shared.replay import (Dataset, DatasetImage, MissionReplay, ReplayFrame, image_size, load_dataset,
+from shared.data.replay import (Dataset, DatasetImage, MissionReplay, ReplayFrame, image_size, load_dataset,
                            parse_yolo_names, synthetic_dataset)
 
 N_BORING, N_INTERESTING = 24, 6
@@ -345,7 +346,7 @@ def test_write_outputs(ds, tmp_path):
 
 def test_cli_export_and_errors(tmp_path, capsys, yolo_dir):
     parser = argparse.ArgumentParser(prog="airint replay export")
-    replay_cli.add_arguments(parser)
+    cli_args.replay_export(parser)
     args = parser.parse_args(["--out", str(tmp_path / "o"), "--dataset", "synthetic", "--max-images", "3",
                               "--size", "96x64", "--seed", "2"])
     assert replay_cli.run(args) == 0

@@ -10,9 +10,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from shared.bus import Mailbox, open_session, put, subscribe, wait_until
+from shared.wire.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
-from shared.protocol import Detections, Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, Status, decode
+from shared.wire.protocol import Detections, Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, Status, decode
 from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -134,7 +134,7 @@ def test_malformed_payloads_on_every_key_are_survived(router, frames_dir, tmp_pa
             for g in garbage:
                 put(base.session, key, g, "control")
         # a valid message with a wrong image inside
-        from shared.protocol import Frame
+        from shared.wire.protocol import Frame
         put(base.session, KEYS.frame(ROBOT), Frame(ROBOT, 0, time.time(), b"\xff\xd8notajpeg", 10, 10).encode(), "frame")
         # feedback: truncated, the wrong type, out of range (fseq 0)
         good = Feedback(ROBOT, 0, "uninteresting", "x", 1, 0, "e").to_wire()

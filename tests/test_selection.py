@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from shared.selection import AdaptiveThreshold, FixedThreshold, MovingAverage, make_selector
+from shared.vision.selection import AdaptiveThreshold, FixedThreshold, MovingAverage, make_selector
 
 
 def test_moving_average():

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from shared.detector import DetectorConfig, build_detector, last_layer, model_id
-from shared.headsync import apply_head
-from shared.protocol import Annotation, HeadUpdate, TrainerStatus, decode
+from shared.detection.model import DetectorConfig, build_detector, last_layer, model_id
+from shared.detection.headsync import apply_head
+from shared.wire.protocol import Annotation, HeadUpdate, TrainerStatus, decode
 from services.base.trainer import TrainerCore
 
 torch.set_num_threads(1)

@@ -18,14 +18,14 @@ import numpy as np
 import pytest
 import torch
 
-from shared.boxes import on_instance, truth_of
-from shared.bus import Mailbox, open_session, put, subscribe, wait_until
+from shared.detection.boxes import on_instance, truth_of
+from shared.wire.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
-from shared.detdata import load_split
-from shared.detector import last_layer, load_checkpoint, model_id
-from shared.headsync import head_message
+from shared.detection.data import load_split
+from shared.detection.model import last_layer, load_checkpoint, model_id
+from shared.detection.headsync import head_message
 from shared.paths import REPO_ROOT, aquarium_dir
-from shared.protocol import (Annotation, Detections, Frame, HeadUpdate, Keys, SceneAck, Status, TrainerStatus,
+from shared.wire.protocol import (Annotation, Detections, Frame, HeadUpdate, Keys, SceneAck, Status, TrainerStatus,
                              decode)
 from services.base.trainer import TrainerCore, run as run_trainer
 from services.robot.detector import OnboardDetector, run as run_detector

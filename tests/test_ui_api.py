@@ -12,7 +12,7 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from shared.protocol import Keys
+from shared.wire.protocol import Keys
 from services.annotator_ui.app import create_app
 from services.annotator_ui.publisher import redeliver
 from services.annotator_ui.routers import LiveSettings
@@ -523,7 +523,7 @@ def test_everything_survives_a_restart_of_the_ui(data_dir):
 # Wiring
 # ---------------------------------------------------------------------------------------------
 def test_cli_and_launcher_know_the_base_services():
-    from services.cli import build_parser, overrides
+    from cli.main import build_parser, overrides
     from services.launcher import service_commands
 
     args = build_parser().parse_args(["ui", "--port", "8123", "--host", "0.0.0.0", "--data-dir", "/tmp/x",

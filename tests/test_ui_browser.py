@@ -14,8 +14,8 @@ import time
 import httpx
 import pytest
 
-from shared.bus import Mailbox, open_session, put, subscribe, wait_until
-from shared.protocol import Annotation, Feedback, Keys, Status, decode
+from shared.wire.bus import Mailbox, open_session, put, subscribe, wait_until
+from shared.wire.protocol import Annotation, Feedback, Keys, Status, decode
 from tests.basestation import base_cfg, make_scene
 from tests.procs import REPO, Service, free_port
 

@@ -161,7 +161,7 @@ def test_link_controls_setting():
 
 
 def test_cli_flag_and_launcher_pass_the_relays_control_to_the_ui():
-    from services.cli import build_parser, overrides
+    from cli.main import build_parser, overrides
     from services.launcher import service_commands
 
     args = build_parser().parse_args(["ui", "--link-control", "127.0.0.1:1", "--link-control", "ugv2=127.0.0.1:2"])

@@ -18,8 +18,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from shared.bus import open_session
-from shared.protocol import Keys
+from shared.wire.bus import open_session
+from shared.wire.protocol import Keys
 from services.annotator_ui.links import LinkTarget, parse_link_controls
 from services.annotator_ui.links import router as links_router
 from services.annotator_ui.publisher import FeedbackSync, Publisher, Redelivery, ZenohPublisher

@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from starlette.requests import HTTPConnection
 
 from shared.config import ConfigError
-from shared.link import LinkError
+from services.link.emulator import LinkError
 from services.link.control import call, split_hostport
 
 log = logging.getLogger("ui")

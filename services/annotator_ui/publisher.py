@@ -18,8 +18,8 @@ from typing import Protocol
 
 import zenoh
 
-from shared.bus import Mailbox, put, subscribe
-from shared.protocol import Annotation, Feedback, FeedbackAck, Keys, ProtocolError, decode
+from shared.wire.bus import Mailbox, put, subscribe
+from shared.wire.protocol import Annotation, Feedback, FeedbackAck, Keys, ProtocolError, decode
 from services.base.store import IMPORT_ROBOT, StoredAnnotation, StoredVerdict, Store
 from services.runtime import Rejections
 

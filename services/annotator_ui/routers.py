@@ -19,7 +19,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from starlette.requests import HTTPConnection
 
-from shared.protocol import MAX_JPEG_BYTES
+from shared.wire.protocol import MAX_JPEG_BYTES
 from services.annotator_ui import formats
 from services.annotator_ui.formats import FormatError, ParsedImage
 from services.annotator_ui.models import (ID_PATTERN, AnnotationOut, ClassOut, ImportResult, SceneDetail,

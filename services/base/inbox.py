@@ -14,12 +14,12 @@ import time
 
 import zenoh
 
-from shared.bus import Mailbox, open_session, put, subscribe
-from shared.protocol import Keys, ProtocolError, Scene, SceneAck, Status, check_id, decode
+from shared.wire.bus import Mailbox, open_session, put, subscribe
+from shared.wire.protocol import Keys, ProtocolError, Scene, SceneAck, Status, check_id, decode
 from services.base.store import Store
 
 try:  # the trainer's own status message (detector issue); without it, trainers publish a Status
-    from shared.protocol import TrainerStatus
+    from shared.wire.protocol import TrainerStatus
 except ImportError:  # pragma: no cover
     TrainerStatus = None
 from services.runtime import Rejections, start_service, stop_event

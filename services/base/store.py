@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from shared.protocol import Scene
+from shared.wire.protocol import Scene
 
 DB_NAME = "base.sqlite"
 SCHEMA_VERSION = 2             # 2: the feedback log (fseq per robot), its acks, meta

@@ -19,14 +19,14 @@ from pathlib import Path
 
 import zenoh
 
-from shared.bus import Mailbox, RateMeter, declare_publisher, open_session, subscribe
+from shared.wire.bus import Mailbox, RateMeter, declare_publisher, open_session, subscribe
 from shared.config import ConfigError
-from shared.detdata import load_split
-from shared.detector import last_layer, load_checkpoint, model_id, read_bgr
-from shared.fewshot import FineTuner, WeightedMixtureSampler, cache_image, imprint, k_shot_images
-from shared.headsync import head_message
+from shared.detection.data import load_split
+from shared.detection.model import last_layer, load_checkpoint, model_id, read_bgr
+from shared.detection.fewshot import FineTuner, WeightedMixtureSampler, cache_image, imprint, k_shot_images
+from shared.detection.headsync import head_message
 from shared.paths import REPO_ROOT, aquarium_dir
-from shared.protocol import Annotation, Keys, ProtocolError, TrainerStatus, decode
+from shared.wire.protocol import Annotation, Keys, ProtocolError, TrainerStatus, decode
 from services.runtime import Rejections, start_service, stop_event
 
 log = logging.getLogger("trainer")

@@ -3,7 +3,7 @@
 ``GET /status`` → settings, counters, connections, schedule. ``POST /set`` with
 ``{"up": false}`` / ``{"loss_pct": 30, "delay_ms": 100, "rate_kbit": 1000}`` changes settings
 (only the names given). ``POST /reset`` cuts every connection. ``POST /schedule`` with a schedule
-(``shared.link.parse_schedule``) starts it, replacing a running one; ``DELETE /schedule`` stops it.
+(``services.link.emulator.parse_schedule``) starts it, replacing a running one; ``DELETE /schedule`` stops it.
 A bad body is answered 400 with a message naming the field.
 
 :class:`LinkControl` holds the state both emulators read; the emulator registers ``on_change``
@@ -20,7 +20,7 @@ import urllib.request
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Callable
 
-from shared.link import Impairment, LinkError, LinkSettings, Step, parse_schedule
+from services.link.emulator import Impairment, LinkError, LinkSettings, Step, parse_schedule
 
 log = logging.getLogger("link")
 
@@ -195,3 +195,55 @@ def call(control: str, method: str, path: str, body: Any | None = None, timeout:
         except (json.JSONDecodeError, AttributeError):
             message = str(e)
         raise LinkError(message) from None
+
+
+def set_changes(args) -> dict:
+    """The ``POST /set`` body that ``airint link set`` flags ask for."""
+    changes: dict = LinkSettings().to_dict() if args.clear else {}
+    if args.down:
+        changes["up"] = False
+    if args.up:
+        changes["up"] = True
+    for name in ("loss_pct", "delay_ms", "jitter_ms", "rate_kbit", "rto_ms"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
+    return changes
+
+
+def run_command(cmd: str, args, cfg) -> int:
+    """``airint link set|status|schedule``: ask the running emulator's control API; exit code."""
+    import sys
+
+    from services.link.emulator import load_schedule, schedule_to_wire
+
+    control = cfg["link"]["control"]
+    try:
+        if cmd == "set":
+            changes = set_changes(args)
+            if not changes and not args.reset:
+                print("airint link set: nothing to change (see --help)", file=sys.stderr)
+                return 2
+            out = call(control, "POST", "/set", changes) if changes else None
+            if args.reset:
+                out = call(control, "POST", "/reset", {})
+            print(json.dumps(out["settings"]))
+            return 0
+        if cmd == "status":
+            print(json.dumps(call(control, "GET", "/status"), indent=2))
+            return 0
+        if args.stop:
+            call(control, "DELETE", "/schedule")
+            return 0
+        if not args.file:
+            print("airint link schedule: give a FILE or --stop", file=sys.stderr)
+            return 2
+        out = call(control, "POST", "/schedule", schedule_to_wire(load_schedule(args.file)))
+        print(json.dumps(out["schedule"]))
+        return 0
+    except LinkError as e:
+        print(f"airint link {cmd}: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"airint link {cmd}: control API at {control} not reachable ({e}); is the emulator running?",
+              file=sys.stderr)
+        return 1

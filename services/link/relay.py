@@ -1,7 +1,7 @@
 """``airint link relay``: a TCP relay between the robot router and the base router that impairs.
 
 Every connection accepted on ``listen`` gets its own connection to ``upstream``; two pumps per
-connection (robot→base "up", base→robot "down") carry chunks through ``shared.link.Impairment``:
+connection (robot→base "up", base→robot "down") carry chunks through ``services.link.emulator.Impairment``:
 
 read chunk ─▶ (down? drop) ─▶ token bucket (shared by all connections, per direction)
            ─▶ release time = now + delay ± jitter + loss stall (FIFO per stream) ─▶ bounded queue
@@ -21,7 +21,8 @@ import socket
 import struct
 import time
 
-from shared.link import LinkSettings, TokenBucket
+from services.link.emulator import LinkSettings, TokenBucket, load_schedule, settings_from_config
+from shared.logs import setup_logging
 from services.link.control import LinkControl, describe
 
 log = logging.getLogger("link")
@@ -200,3 +201,32 @@ class Relay:
             else:
                 await stop.wait()
         self.reset()
+
+
+def main(cfg, schedule_file: str | None = None) -> int:
+    """``airint link relay``: the relay and its control API until SIGINT/SIGTERM."""
+    from services.link.control import serve_control, split_hostport
+    from services.runtime import stop_event
+
+    link = cfg["link"]
+    setup_logging("link", cfg["runtime"]["log_level"])
+    control = LinkControl(settings_from_config(cfg), seed=link["seed"])
+    relay = Relay(control, split_hostport(link["relay_listen"]), split_hostport(link["base_link_listen"]))
+    server = serve_control(control, *split_hostport(link["control"]))
+    if schedule_file:
+        control.start_schedule(load_schedule(schedule_file))
+    stop = stop_event()
+
+    async def run():
+        done = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        import threading
+        threading.Thread(target=lambda: (stop.wait(), loop.call_soon_threadsafe(done.set)), daemon=True).start()
+        await relay.serve(done)
+
+    try:
+        asyncio.run(run())
+    finally:
+        control.stop_schedule()
+        server.shutdown()
+    return 0

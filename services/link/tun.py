@@ -4,7 +4,7 @@
 
   robot netns                                   base netns
   10.77.0.1 ── tun device ══ this forwarder ══ tun device ── 10.77.0.2
-                             (shared.link.Impairment per packet: drop, delay, jitter, rate)
+                             (services.link.emulator.Impairment per packet: drop, delay, jitter, rate)
 
 The two namespaces have no other path between them, so every IP packet between the robot side and
 the base side crosses the forwarder, which decides per packet (``Impairment.packet``): dropped when
@@ -30,7 +30,7 @@ import threading
 import time
 import uuid
 
-from shared.link import LinkSettings, TokenBucket
+from services.link.emulator import LinkSettings, TokenBucket, settings_from_config
 from services.link.control import LinkControl, describe, serve_control, split_hostport
 
 log = logging.getLogger("link")
@@ -234,7 +234,6 @@ class TunForwarder:
 
 def main(cfg, robot_ns: str, base_ns: str, setup: bool = False) -> int:
     from shared.logs import setup_logging
-    from services.link.cli import settings_from_config
     from services.runtime import stop_event
 
     setup_logging("link", cfg["runtime"]["log_level"])

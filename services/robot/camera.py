@@ -6,8 +6,8 @@ import time
 import cv2
 import numpy as np
 
-from shared.bus import RateMeter, declare_publisher, open_session
-from shared.protocol import Frame, Keys, ProtocolError, decode
+from shared.wire.bus import RateMeter, declare_publisher, open_session
+from shared.wire.protocol import Frame, Keys, ProtocolError, decode
 from services.robot.sources import SourceError, frames
 from services.runtime import StatusReporter, start_service, stop_event
 

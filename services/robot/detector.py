@@ -15,10 +15,10 @@ import time
 
 import zenoh
 
-from shared.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, subscribe
-from shared.detector import detect, fold_batchnorm, last_layer, load_checkpoint, model_id, set_test_proposals
-from shared.headsync import HeadRejected, apply_head
-from shared.protocol import Detections, HeadUpdate, Keys, ProtocolError, TrainerStatus, decode
+from shared.wire.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, subscribe
+from shared.detection.model import detect, fold_batchnorm, last_layer, load_checkpoint, model_id, set_test_proposals
+from shared.detection.headsync import HeadRejected, apply_head
+from shared.wire.protocol import Detections, HeadUpdate, Keys, ProtocolError, TrainerStatus, decode
 from services.robot.camera import decode_frame
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
@@ -34,7 +34,7 @@ class OnboardDetector:
         self.robot = robot
         self.model_id = model_id(model)
         # frozen features: their BatchNorms fold into the convs, about 6 % off every frame; the
-        # model id stays, so the trainer's heads still apply (shared.detector.fold_batchnorm)
+        # model id stays, so the trainer's heads still apply (shared.detection.model.fold_batchnorm)
         fold_batchnorm(self.model)
         self.base_classes = set(last_layer(model).class_names)
         self.score_thresh = score_thresh

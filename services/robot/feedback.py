@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 from typing import Callable
 
-from shared.protocol import Feedback, FeedbackAck
+from shared.wire.protocol import Feedback, FeedbackAck
 from services.robot.outbox import Outbox
 
 log = logging.getLogger("filter")

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 import zenoh
 
-from shared.bus import LatestSlot, Mailbox, RateMeter, open_session, put, subscribe
-from shared.interest import InterestScorer
-from shared.protocol import Detections, Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, decode
-from shared.selection import make_selector
+from shared.wire.bus import LatestSlot, Mailbox, RateMeter, open_session, put, subscribe
+from shared.vision.interest import InterestScorer
+from shared.wire.protocol import Detections, Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, decode
+from shared.vision.selection import make_selector
 from services.robot.feedback import FeedbackOrder
 from services.robot.outbox import Outbox, PendingScene
 from services.robot.camera import decode_frame

@@ -1,0 +1,219 @@
+"""Detector benchmark figures for ``make bench``: ``bench_detector() -> dict``.
+
+* ``detector_fps_320_1thread``: onboard detector (base checkpoint, BatchNorms folded as on the
+  robot) frames/s at 320 px, 1 thread; ``detector_fps_320_1thread_unfolded``: the same model
+  unfolded, measured in turns with it;
+* ``finetune_it_per_s``: last-layer iterations/s on cached box-head features (4 images x 128 RoIs);
+* ``full_forward_it_per_s``: the same step through full forward passes (what the cache saves);
+* ``annotation_to_detection_s``: an annotation put on Zenoh -> the robot's first detection of the
+  new class on a held-out photo (router, trainer and detector in this process, loopback);
+* ``head_payload_bytes`` (the trainer's head after the run) and ``head_payload_bytes_20_classes``.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import statistics
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.detection.boxes import on_instance, truth_of
+from shared.paths import REPO_ROOT, aquarium_dir
+
+CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+
+
+def _images(novel: str = "stingray"):
+    from shared.detection.data import load_split
+
+    train, _ = load_split(str(aquarium_dir()), ["train"], keep=[novel])
+    valid, _ = load_split(str(aquarium_dir()), ["valid"], keep=[novel])
+    return [im for im in train if novel in im.labels][:3], [im for im in valid if novel in im.labels][:6]
+
+
+def bench_fps(models, images, n: int = 30) -> list[float]:
+    """Frames/s of each model (median frame time), the models taking turns frame by frame so
+    that a machine slowing down meanwhile slows them alike."""
+    from shared.detection.model import detect, read_bgr
+
+    frames = [read_bgr(im.path) for im in images]
+    for m in models:
+        detect(m, frames[0])
+    times: list[list[float]] = [[] for _ in models]
+    for i in range(n):
+        for m, ts in zip(models, times):
+            t = time.perf_counter()
+            detect(m, frames[i % len(frames)])
+            ts.append(time.perf_counter() - t)
+    return [1.0 / statistics.median(ts) for ts in times]
+
+
+def bench_finetune(model, images, steps: int = 200) -> tuple[float, float]:
+    import copy
+
+    from shared.detection.model import last_layer, read_bgr
+    from shared.detection.fewshot import FineTuner, cache_image, full_forward_loss, sample_rois, labels_for
+
+    pred = copy.deepcopy(last_layer(model))
+    ft = FineTuner(pred, seed=0)
+    keys = []
+    for i, im in enumerate(images[:4]):
+        c = cache_image(model, read_bgr(im.path), im.boxes, im.labels, key=str(i))
+        pred.add_class(im.labels[0])  # idempotent
+        ft.add(c)
+        keys.append(str(i))
+    ft.step(keys)
+    t = time.perf_counter()
+    for _ in range(steps):
+        ft.step(keys)
+    cached = steps / (time.perf_counter() - t)
+    # the same work through full forwards (backbone + box head per image), a few steps
+    n, t = 3, time.perf_counter()
+    for _ in range(n):
+        for k in keys:
+            c = ft.pool[k]
+            idx = sample_rois(labels_for(c, pred), 128, 0.25, ft.gen)
+            full_forward_loss(model, read_bgr(images[int(k)].path), c, idx)
+    full = n / (time.perf_counter() - t)
+    return cached, full
+
+
+def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int | None = None) -> tuple[float, int, float]:
+    """Seconds from an annotation's put to the first robot box of its class on one of its instances
+    (IoU >= 0.5; NaN if none within ``timeout``), to its first box anywhere, and to the head on the
+    robot; and the head's bytes. ``first_head_iters``: the trainer's warm-up (default: the config's)."""
+    from shared.wire.bus import Mailbox, open_session, put, subscribe
+    from shared.config import load_config
+    from shared.detection.model import load_checkpoint, read_bgr
+    from shared.wire.protocol import Annotation, Detections, Frame, Keys, decode
+    from services.base.trainer import TrainerCore, run as run_trainer
+    from services.robot.detector import OnboardDetector, run as run_detector
+    import cv2
+    import socket
+    import tempfile
+
+    novel = "stingray"
+    shots, held = _images(novel)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    base_cfg = load_config(env={})
+    router = open_session(base_cfg["zenoh"], mode="router", listen=[endpoint], connect=[])
+    tmp = tempfile.mkdtemp(prefix="airint-bench-")
+    cfg = base_cfg.override({("zenoh", "connect"): [endpoint], ("bus", "robot_id"): "benchbot",
+                             ("runtime", "state_dir"): tmp, ("detector", "score_thresh"): 0.3})
+    if first_head_iters is not None:
+        cfg = cfg.override({("trainer", "first_head_iters"): int(first_head_iters)})
+    keys = Keys(cfg["bus"]["prefix"])
+    trainer = TrainerCore(load_checkpoint(CHECKPOINT), Path(tmp) / "trainer", aquarium_dir(), idle_after_iters=500)
+    robot = OnboardDetector(load_checkpoint(CHECKPOINT), "benchbot", 0.3)
+    stops = [threading.Event(), threading.Event()]
+    threads = [threading.Thread(target=run_trainer, args=(cfg, stops[0], trainer), daemon=True),
+               threading.Thread(target=run_detector, args=(cfg, stops[1], robot), daemon=True)]
+    for th in threads:
+        th.start()
+    probe = open_session(cfg["zenoh"])
+    dets = Mailbox()
+    sub = subscribe(probe, keys.detections("benchbot"), dets)
+    frames = []
+    for im in held:
+        ok, jpg = cv2.imencode(".jpg", read_bgr(im.path))
+        frames.append((jpg.tobytes(), im))
+    try:
+        time.sleep(1.5)
+        im = shots[0]
+        boxes = [{"box": [float(c) for c in b], "label": l, "score": 1.0} for b, l in zip(im.boxes.tolist(), im.labels)]
+        ann = Annotation("bench-0", "robot1", 0, os.path.relpath(im.path, aquarium_dir()), im.width, im.height,
+                         boxes, time.time())
+        t0 = time.monotonic()
+        put(probe, keys.annotation(), ann.encode(), "control")
+        latency, any_box, seq, t_head = float("nan"), float("nan"), 0, float("nan")
+        while time.monotonic() - t0 < timeout:
+            if robot.head_version and np.isnan(t_head):
+                t_head = time.monotonic() - t0
+            for _, p in dets.drain():
+                d = decode(Detections, p)
+                src = frames[d.seq % len(frames)][1]
+                gt = truth_of(src.boxes.tolist(), src.labels, novel)
+                for b in d.boxes:
+                    if b["label"] != novel:
+                        continue
+                    if np.isnan(any_box):
+                        any_box = time.monotonic() - t0
+                    if np.isnan(latency) and on_instance(b["box"], gt):
+                        latency = time.monotonic() - t0
+            if not np.isnan(latency):
+                break
+            jpg, src = frames[seq % len(frames)]
+            put(probe, keys.frame("benchbot"), Frame("benchbot", seq, time.time(), jpg, src.width, src.height).encode(),
+                "frame")
+            seq += 1
+            time.sleep(0.2)  # a 5 fps camera
+        from shared.detection.headsync import head_message
+        from shared.detection.model import last_layer
+        head_bytes = len(head_message(last_layer(trainer.model), max(1, trainer.version), trainer.model_id).encode())
+    finally:
+        for s in stops:
+            s.set()
+        for th in threads:
+            th.join(20)
+        sub.undeclare()
+        probe.close()
+        router.close()
+    return latency, any_box, head_bytes, t_head
+
+
+def _delays(latency: float, any_box: float, t_head: float) -> dict:
+    """bench_annotation_to_detection's seconds as results.json keeps them (None: no such box in 60 s)."""
+    def s(v):
+        return None if np.isnan(v) else round(v, 2)
+    return {"annotation_to_detection_s": s(latency), "annotation_to_any_box_s": s(any_box),
+            "annotation_to_robot_head_s": round(t_head, 2)}
+
+
+def bench_detector(quick: bool = False) -> dict:
+    """All detector figures (1 torch thread). Missing checkpoint or data set: ``{"skipped": why}``."""
+    from shared.detection.model import CosineBoxPredictor, fold_batchnorm, load_checkpoint
+    from shared.detection.headsync import head_message
+
+    if not CHECKPOINT.exists() or not aquarium_dir().exists():
+        return {"skipped": "needs models/base/aquarium-mnv2.pt and the aquarium data set"}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model = load_checkpoint(CHECKPOINT)
+        shots, held = _images()
+        out = {"input_size": model.config.input_size, "threads": 1}
+        # the robot's detector folds the BatchNorms into the convs (shared.detection.model.fold_batchnorm)
+        robot_model = copy.deepcopy(model)
+        fold_batchnorm(robot_model)
+        folded, plain = bench_fps([robot_model, model], held, 10 if quick else 30)
+        out["detector_fps_320_1thread"] = round(folded, 2)
+        out["detector_fps_320_1thread_unfolded"] = round(plain, 2)
+        cached, full = bench_finetune(model, shots + held, 50 if quick else 200)
+        out["finetune_it_per_s"] = round(cached, 1)
+        out["full_forward_it_per_s"] = round(full, 2)
+        latency, any_box, head_bytes, t_head = bench_annotation_to_detection()
+        out.update(_delays(latency, any_box, t_head))
+        out["head_payload_bytes"] = head_bytes
+        # the same with the bare imprint as the first head (trainer.first_head_iters = 0, the
+        # behaviour before 2026-12-16): faster boxes, and boxes on half the frames without the class
+        latency, any_box, _, t_head = bench_annotation_to_detection(first_head_iters=0)
+        out["bare_imprint"] = _delays(latency, any_box, t_head)
+        p20 = CosineBoxPredictor(model.config.representation_size, [f"c{i}" for i in range(20)], novel_capacity=0)
+        out["head_payload_bytes_20_classes"] = len(head_message(p20, 1, "0123456789abcdef").encode())
+        return out
+    finally:
+        torch.set_num_threads(threads)
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(bench_detector(quick="--quick" in sys.argv), indent=1))

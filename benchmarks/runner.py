@@ -1,0 +1,184 @@
+"""``airint bench`` / ``make bench``: speed figures into one JSON file (and a readable table).
+
+Speed is measured here, not asserted in unit tests (timings flake on shared machines). Figures
+that depend on the machine are also given as ratios measured in the same run.
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _machine(threads: int) -> dict:
+    import torch
+
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
+            "torch_threads": threads, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def bench_filter(cfg, frames: int = 200) -> dict:
+    """Per-frame cost of the filter on the mission replay: JPEG decode, backbone, memory read + write.
+
+    The steps are those of ``InterestScorer.score``, timed one by one, on a real stream (where
+    the memory's attention is peaked, unlike the random-frame worst case of ``bench_memory``).
+    """
+    from shared.data.replay import replay_from_config
+    from shared.vision.interest import InterestScorer
+
+    replay = replay_from_config(cfg)
+    jpegs = [cv2.imencode(".jpg", fr.image)[1].tobytes() for _, fr in zip(range(frames + 5), replay)]
+    scorer = InterestScorer.from_config(cfg)
+    rows = []
+    for j in jpegs:
+        t0 = time.perf_counter()
+        img = cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)
+        t1 = time.perf_counter()
+        x = scorer.backbone.encode(img)
+        t2 = time.perf_counter()
+        scorer.memory.read(x)
+        scorer.memory.write(x)
+        t3 = time.perf_counter()
+        rows.append((t1 - t0, t2 - t1, t3 - t2))
+    rows = np.array(rows[5:]) * 1000  # the first frames warm up allocators and FFT plans
+    med = np.median(rows, axis=0)
+    frame_ms = float(np.median(rows.sum(axis=1)))
+    return {"frames": len(rows), "input_size": cfg["backbone"]["input_size"], "memory_size": cfg["memory"]["size"],
+            "feature_shape": list(scorer.memory.shape), "stream": replay.description,
+            "frame_ms_median": frame_ms, "frames_per_s": 1000.0 / frame_ms,
+            "decode_ms_median": float(med[0]), "backbone_ms_median": float(med[1]),
+            "memory_ms_median": float(med[2]), "memory_to_backbone": float(med[2] / med[1]),
+            "target_frames_per_s": 20.0, "target_memory_to_backbone": 0.25}
+
+
+def write_markdown(results: dict, path: Path) -> None:
+    m, f = results["machine"], results["filter"]
+    lines = ["# Benchmarks", "", f"Machine: {m['processor']}, {m['cpus']} CPUs, torch {m['torch']}, "
+             f"{m['torch_threads']} torch thread(s), {m['date']}. Written by `make bench` "
+             "(`bench/results.json` has every figure).", "",
+             "| figure | value | target |", "|---|---|---|",
+             f"| filter frames/s at {f['input_size']} px, mission replay (decode + backbone + memory, N={f['memory_size']}) "
+             f"| {f['frames_per_s']:.1f} | >= {f['target_frames_per_s']:.0f} |",
+             f"| backbone ms/frame | {f['backbone_ms_median']:.1f} | |",
+             f"| memory read + write ms/frame on the replay, N={f['memory_size']} | {f['memory_ms_median']:.1f} "
+             f"({f['memory_to_backbone']:.0%} of the backbone) | <= 25 % |"]
+    for n, row in results["memory"].items():
+        lines.append(f"| memory worst case (random {'x'.join(map(str, f['feature_shape']))} frames) at {n}: "
+                     "read / write / read-then-write ms | "
+                     f"{row['read_ms']:.1f} / {row['write_ms']:.1f} / {row['read_then_write_ms']:.1f} "
+                     f"({row['ratio_to_backbone']:.0%} of the backbone) | |")
+    n100 = results["memory"].get("N=100", {})
+    if "naive_read_ms" in n100:
+        lines.append(f"| read at N=100: brute-force shifts / FFT re-transforming every cube / cached spectra ms | "
+                     f"{n100['naive_read_ms']:.0f} / {n100['uncached_fft_read_ms']:.0f} / {n100['read_ms']:.1f} | |")
+    mi = results.get("mission")
+    if mi:
+        lines.append(f"| default mission ({mi['frames']} frames, {mi['interesting']} interesting): frames / JPEG bytes "
+                     f"the filter sends of all | {mi['send_ratio']:.3f} / {mi['bytes_ratio']:.3f} | |")
+        if "aucop" in mi:
+            a, r = mi["aucop"], mi["aucop_random"]
+            lines.append("| default mission AUC-OP delta 1 / 2 / 4: memory filter (random scores, mean of 20) | "
+                         + " / ".join(f"{a[k]:.3f}" for k in a) + " (" + " / ".join(f"{r[k]:.3f}" for k in a)
+                         + ") | |")
+    d = results.get("detector", {})
+    if "skipped" in d:
+        lines.append(f"| detector | skipped: {d['skipped']} | |")
+    elif d:
+        unfolded = d.get("detector_fps_320_1thread_unfolded")
+        lines += [f"| detector frames/s at {d['input_size']} px, 1 thread (BatchNorms folded, as on the robot; "
+                  f"not folded) | {d['detector_fps_320_1thread']:.1f}"
+                  + (f" ({unfolded:.1f})" if unfolded else "") + " | >= 8 |",
+                  f"| last-layer fine-tuning it/s: cached box-head features / full forward passes | "
+                  f"{d['finetune_it_per_s']:.0f} / {d['full_forward_it_per_s']:.1f} | |",
+                  "| annotation -> robot-side box of the new class on one of its instances (IoU >= 0.5), s "
+                  f"(first box of it anywhere; head on the robot) | {_seconds(d['annotation_to_detection_s'])} "
+                  f"({_seconds(d.get('annotation_to_any_box_s'))}; {d['annotation_to_robot_head_s']:.2f}) | <= 15 |",
+                  *([f"| the same with the bare imprint as the first head (trainer.first_head_iters = 0; it also "
+                     f"boxes about half the frames without the class, docs/detector.md) | "
+                     f"{_seconds(b['annotation_to_detection_s'])} ({_seconds(b['annotation_to_any_box_s'])}; "
+                     f"{b['annotation_to_robot_head_s']:.2f}) | |"] if (b := d.get("bare_imprint")) else []),
+                  f"| head payload bytes (now / 20 classes) | {d['head_payload_bytes']} / "
+                  f"{d['head_payload_bytes_20_classes']} | <= 1 MB |"]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def bench_mission(cfg, max_frames: int = 0) -> dict:
+    """The default mission offline: the filter's scores and selection over the whole replay.
+
+    Bandwidth as the paper's Table IV counts it: frames and JPEG bytes the filter would send of
+    all the camera's; AUC-OP (delta 1, 2, 4) against the replay's ground truth, beside the mean of
+    20 random score sequences. ``airint eval mission`` measures the same over the real link.
+    """
+    from shared.data.replay import replay_from_config
+    from eval.aucop import DEFAULT_DELTAS, delta_key, online_precision_curves
+    from shared.vision.interest import InterestScorer
+    from eval.mission.report import random_baseline
+    from shared.vision.selection import make_selector
+
+    replay = replay_from_config(cfg)
+    f = cfg["filter"]
+    scorer = InterestScorer.from_config(cfg)
+    select = make_selector(f["threshold_mode"], f["threshold"], f["target_ratio"], f["ratio_window"], f["warmup_frames"])
+    scores, sent, frame_bytes, sent_bytes = [], 0, 0, 0
+    for i, fr in enumerate(replay):
+        if max_frames and i >= max_frames:
+            break
+        jpeg = len(cv2.imencode(".jpg", fr.image)[1])
+        s = scorer.score(fr.image).score
+        chosen = select(s)
+        scores.append(s)
+        frame_bytes += jpeg
+        sent += chosen
+        sent_bytes += jpeg if chosen else 0
+    n = len(scores)
+    gt = sorted(g for g in replay.interesting_frames() if g < n)
+    out = {"stream": replay.description, "frames": n, "interesting": len(gt), "sent": sent,
+           "send_ratio": sent / max(n, 1), "bytes_ratio": sent_bytes / max(frame_bytes, 1)}
+    if gt:
+        curves = online_precision_curves(np.asarray(scores, float), gt, DEFAULT_DELTAS, tol=1)
+        out["aucop"] = {delta_key(d): float(c.mean()) for d, c in zip(DEFAULT_DELTAS, curves)}
+        out["aucop_random"] = random_baseline(gt, n, DEFAULT_DELTAS)["mean"]
+    return out
+
+
+def _seconds(v) -> str:
+    return "none in 60 s" if v is None else f"{v:.2f}"
+
+
+def main(cfg, out: str, quick: bool = False) -> int:
+    from services.runtime import limit_threads
+    from benchmarks.memory import bench_memory
+
+    threads = cfg["runtime"]["torch_threads"]
+    limit_threads(threads)
+    results = {"machine": _machine(threads)}
+    print("bench: filter frames/s ...", flush=True)
+    results["filter"] = bench_filter(cfg, frames=40 if quick else 200)
+    print("bench: memory read/write ...", flush=True)
+    c, h, w = results["filter"]["feature_shape"]  # the cube the filter really stores
+    mem = bench_memory(sizes=(100, 500, 1000), c=c, h=h, w=w, repeats=5 if quick else 20,
+                       naive_repeats=1 if quick else 3)
+    backbone_ms = results["filter"]["backbone_ms_median"]
+    for row in mem.values():
+        row["ratio_to_backbone"] = row["read_then_write_ms"] / backbone_ms
+    results["memory"] = mem
+    print("bench: default mission (filter offline over the replay) ...", flush=True)
+    results["mission"] = bench_mission(cfg, max_frames=300 if quick else 0)
+    print("bench: detector ...", flush=True)
+    from benchmarks.detector import bench_detector
+    results["detector"] = bench_detector(quick=quick)
+    out_path = Path(out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(results, indent=2) + "\n")
+    write_markdown(results, out_path.with_name("README.md"))
+    print(json.dumps(results, indent=2))
+    print(f"bench: wrote {out_path} and {out_path.with_name('README.md')}")
+    return 0

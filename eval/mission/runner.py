@@ -1,0 +1,554 @@
+"""``airint eval mission``: the paper's experiment section in one command, on the real processes.
+
+For every combination of link profile x k x seed, one *run*:
+
+1. a fresh state directory and config file (free loopback ports) under ``--out``;
+2. the real services as child processes: robot router, link emulator (``airint link relay``) and
+   base router (or one ``airint router`` with ``--link none``), ``base inbox``, ``ui``,
+   ``base trainer``, ``robot filter``, ``robot detector`` (trainer and detector only if the base
+   checkpoint exists), each logging to ``logs/NAME.log``; bounded waits for each to come up;
+3. a *monitor* (a zenoh client on the robot router, in this process) records every camera frame
+   (seq, JPEG bytes), every detection, the robot's status counters and every head the robot gets;
+4. a *simulated operator* (``eval/mission/operator.py``) judges the UI's queue over REST from the
+   replay's ground truth (N / I with at most k boxes per class) after a human-like delay;
+5. the camera plays the replay ``--passes`` times (the second pass revisits every scene: there the
+   memory alone has learnt them, the detector knows the operator's classes), then the outbox
+   drains and the operator empties the queue (bounded), and every process is stopped — always, in
+   ``finally``, SIGTERM then SIGKILL.
+
+Per-frame scores come from the live filter itself (``filter.scores_log``: ``frame_seq
+memory_score fused_score``), so AUC-OP measures what the robot really computed, with the
+operator's feedback and the heads as they arrived. After the runs the held-out AP of every head
+version is computed offline (the recorded heads applied to the base checkpoint, pycocotools on
+valid/test images the mission did not show). ``eval/mission/report.py`` writes the tables,
+plots and ``summary.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections import deque
+from pathlib import Path
+
+from shared.paths import REPO_ROOT, aquarium_dir
+
+log = logging.getLogger("eval_mission")
+
+#: Link profiles: settings applied through the emulator's control API once the link is up.
+PROFILES = {
+    "clean": {},
+    "lossy": {"set": {"loss_pct": 5.0, "delay_ms": 60.0, "jitter_ms": 20.0, "rate_kbit": 2000.0}},
+    "outages": {"schedule": {"flap": {"at": 15.0, "down_s": 6.0, "up_s": 20.0, "count": 40}}},
+    "none": {},  # no emulator: every service on one router
+}
+QUICK = {"max_images": 30, "fps": 6.0, "passes": 2, "operator_delay": 1.0, "eval_images": 30}
+
+
+# ---------------------------------------------------------------------------------------------
+# Processes
+# ---------------------------------------------------------------------------------------------
+class Processes:
+    """Child processes (``python -m cli ...``), each logging to a file; :meth:`stop_all` ends them."""
+
+    def __init__(self, config: Path, logs: Path):
+        self.config, self.logs = config, logs
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.stopped: set[str] = set()  # stopped on purpose: not a failure
+        logs.mkdir(parents=True, exist_ok=True)
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        argv = [sys.executable, "-m", "cli", "--config", str(self.config), *args]
+        with open(self.logs / f"{name}.log", "ab") as out:
+            p = subprocess.Popen(argv, cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with_parent)
+        self.procs[name] = p
+        return p
+
+    def dead(self) -> list[tuple[str, int]]:
+        return [(n, p.returncode) for n, p in self.procs.items() if p.poll() is not None and n not in self.stopped]
+
+    def stop(self, name: str, grace: float = 10.0) -> None:
+        p = self.procs.get(name)
+        self.stopped.add(name)
+        if p is None or p.poll() is not None:
+            return
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(grace)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+    def stop_all(self, grace: float = 10.0) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        end = time.monotonic() + grace
+        for p in reversed(list(self.procs.values())):
+            try:
+                p.wait(max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def tail(self, name: str, n: int = 15) -> str:
+        try:
+            return "".join((self.logs / f"{name}.log").read_text(errors="replace").splitlines(True)[-n:])
+        except OSError:
+            return ""
+
+
+def _die_with_parent() -> None:
+    """In the child (Linux): SIGTERM when this process dies, even by SIGKILL, so no service outlives it."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _toml(v) -> str:
+    return json.dumps(v) if not isinstance(v, bool) else ("true" if v else "false")
+
+
+def write_config(path: Path, sections: dict[str, dict]) -> Path:
+    path.write_text("".join(f"[{s}]\n" + "".join(f"{k} = {_toml(v)}\n" for k, v in kv.items()) + "\n"
+                            for s, kv in sections.items()))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# The monitor: what the robot side sees, recorded from a zenoh client on the robot router
+# ---------------------------------------------------------------------------------------------
+class Monitor:
+    def __init__(self, cfg, robot_endpoint: str, robot: str):
+        from shared.wire.bus import open_session
+        from shared.wire.protocol import Keys
+
+        self.keys, self.robot = Keys(cfg["bus"]["prefix"]), robot
+        self.frames: dict[int, tuple[float, int]] = {}  # seq -> (time, jpeg bytes)
+        self.detections: list[list] = []  # [stamp, frame_seq, head_version, [informed labels], [[x1, y1, x2, y2, label]]]
+        self.status: dict[str, dict] = {}                # service -> {"stamp", "counters", "seen"}
+        self.trainer: dict | None = None
+        self.heads: list[tuple[float, bytes]] = []       # (time received, HeadUpdate payload)
+        self._raw: deque = deque()
+        self.session = open_session(cfg["zenoh"], connect=[robot_endpoint])
+        k = self.keys
+        self.subs = [self.session.declare_subscriber(key, self._on(kind)) for kind, key in
+                     (("frame", k.frame(robot)), ("det", k.detections(robot)), ("status", k.status(robot)),
+                      ("head", k.head()), ("trainer", k.trainer_status()))]
+
+    def _on(self, kind: str):
+        def cb(sample) -> None:  # copy and return (decoding happens in poll())
+            self._raw.append((kind, time.time(), sample.payload.to_bytes()))
+        return cb
+
+    def poll(self) -> None:
+        from shared.wire.protocol import Detections, Frame, ProtocolError, Status, TrainerStatus, decode
+
+        while self._raw:
+            kind, t, payload = self._raw.popleft()
+            try:
+                if kind == "frame":
+                    f = decode(Frame, payload)
+                    self.frames.setdefault(f.seq, (t, len(f.jpeg)))
+                elif kind == "det":
+                    d = decode(Detections, payload)
+                    informed = [b for b in d.boxes if b["label"] in d.informed]
+                    labels = sorted({b["label"] for b in informed})
+                    self.detections.append([d.stamp, d.seq, d.head_version, labels,
+                                            [[*map(float, b["box"]), b["label"]] for b in informed]])
+                elif kind == "status":
+                    s = decode(Status, payload)
+                    self.status[s.service] = {"stamp": s.stamp, "counters": dict(s.counters), "seen": t}
+                elif kind == "trainer":
+                    self.trainer = decode(TrainerStatus, payload).__dict__
+                elif kind == "head":
+                    self.heads.append((t, payload))
+            except ProtocolError as e:
+                log.warning("monitor: bad %s message: %s", kind, e)
+
+    def max_frame(self) -> int:
+        return max(self.frames, default=-1)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _http_json(url: str, timeout: float = 2.0):
+    with urllib.request.urlopen(url, timeout=timeout) as r:
+        return json.loads(r.read())
+
+
+def _wait(pred, timeout: float, procs: Processes, what: str, period: float = 0.25) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        dead = procs.dead()
+        if dead:
+            name, code = dead[0]
+            raise RuntimeError(f"{name} exited with code {code} while waiting for {what}:\n{procs.tail(name)}")
+        time.sleep(period)
+    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+# ---------------------------------------------------------------------------------------------
+# One run
+# ---------------------------------------------------------------------------------------------
+def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
+    """Run one mission with the real processes; returns its record (see eval/mission/report.py)."""
+    import shutil
+
+    from shared.data.replay import replay_from_config
+    from eval.mission.operator import OperatorSim, UiClient, replay_truth
+    from shared.config import load_config
+
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
+    state, base_dir = (run_dir / "state").resolve(), (run_dir / "base").resolve()
+    profile = opts["link"]
+    use_link = profile != "none"
+    ports = {k: free_port() for k in ("robot", "relay", "base_link", "base", "control", "ui")}
+    robot_ep, base_ep = f"tcp/127.0.0.1:{ports['robot']}", f"tcp/127.0.0.1:{ports['base']}"
+    seed = opts["seed"]
+    sections = {
+        "zenoh": {"connect": [robot_ep], "router_listen": [robot_ep]},
+        "runtime": {"state_dir": str(state), "torch_threads": 1, "status_period_s": 1.0},
+        "camera": {"fps": opts["fps"], "loop": True},
+        "replay": {"dataset": opts["dataset"], "seed": seed, "max_images": opts["max_images"]},
+        "memory": {"seed": seed},
+        "filter": {"scores_log": str(run_dir.resolve() / "scores.log")},
+        "base": {"data_dir": str(base_dir)},
+        "ui": {"port": ports["ui"]},
+        "trainer": {"image_root": str(base_dir)},
+        "link": {"base_router_listen": base_ep, "base_link_listen": f"127.0.0.1:{ports['base_link']}",
+                 "relay_listen": f"127.0.0.1:{ports['relay']}", "control": f"127.0.0.1:{ports['control']}",
+                 "seed": seed},
+    }
+    if opts.get("ratio") is not None:
+        sections["trainer"]["ratio"] = float(opts["ratio"])
+    if opts.get("target_ratio") is not None:
+        sections["filter"]["target_ratio"] = float(opts["target_ratio"])
+    if opts.get("checkpoint"):
+        sections["detector"] = {"checkpoint": opts["checkpoint"]}
+        sections["trainer"]["checkpoint"] = opts["checkpoint"]
+    config = write_config(run_dir / "config.toml", sections)
+    cfg = load_config(str(config), env={})
+    replay = replay_from_config(cfg)
+    pass_len = len(replay)
+    frames = pass_len * opts["passes"]
+    notes = []
+    if not use_link:
+        notes.append("no link emulator (--link none): every service on one zenoh router")
+    if not opts["detector"]:
+        notes.append(f"memory only: {opts['why_no_detector']}")
+
+    procs = Processes(config, run_dir / "logs")
+    monitor = operator = None
+    stop_operator = threading.Event()
+    op_thread = None
+    record: dict = {"name": name, "params": {k: v for k, v in opts.items() if k not in ("why_no_detector",)},
+                    "frames": frames, "pass_len": pass_len, "notes": notes}
+    try:
+        t_start = time.monotonic()
+        base_connect = [base_ep] if use_link else [robot_ep]
+        if use_link:
+            procs.start("base-router", "link", "router", "--side", "base")
+            procs.start("link", "link", "relay")
+            procs.start("robot-router", "link", "router", "--side", "robot")
+        else:
+            procs.start("router", "router")
+        procs.start("inbox", "base", "inbox", "--connect", *base_connect)
+        procs.start("ui", "ui", "--connect", *base_connect)
+        procs.start("filter", "robot", "filter")
+        if opts["detector"]:
+            procs.start("trainer", "base", "trainer", "--connect", *base_connect)
+            procs.start("detector", "robot", "detector")
+        monitor = Monitor(cfg, robot_ep, cfg["bus"]["robot_id"])
+        ui_url = f"http://127.0.0.1:{ports['ui']}"
+        robot_id = cfg["bus"]["robot_id"]
+
+        def base_sees_robot() -> bool:
+            try:
+                panel = _http_json(ui_url + "/api/status")
+            except (OSError, ValueError):
+                return False
+            return panel["inbox"]["up"] and any(r["robot"] == robot_id and r["link"] == "up" and any(
+                s["name"] == "filter" and s["alive"] for s in r["services"]) for r in panel["robots"])
+
+        def services_up() -> bool:
+            monitor.poll()
+            need = {"filter"} | ({"detector"} if opts["detector"] else set())
+            return need <= set(monitor.status) and (not opts["detector"] or monitor.trainer is not None)
+
+        _wait(services_up, opts["startup_timeout"], procs, "filter" + (", detector and trainer" if opts["detector"] else ""))
+        _wait(base_sees_robot, max(10.0, opts["startup_timeout"] - (time.monotonic() - t_start)), procs,
+              "the base (inbox + UI) to see the robot" + (" through the link" if use_link else ""))
+        record["startup_s"] = time.monotonic() - t_start
+        log.info("%s: services up in %.1f s", name, record["startup_s"])
+        if use_link and PROFILES[profile]:
+            from services.link.control import call
+            prof = PROFILES[profile]
+            if "set" in prof:
+                call(cfg["link"]["control"], "POST", "/set", prof["set"])
+            if "schedule" in prof:
+                call(cfg["link"]["control"], "POST", "/schedule", prof["schedule"])
+            notes.append(f"link profile {profile}: {json.dumps(prof)}")
+
+        operator = OperatorSim(UiClient(ui_url), replay_truth(replay), opts["k"], opts["operator_delay"])
+        op_thread = threading.Thread(target=operator.run, args=(stop_operator,), daemon=True, name="operator")
+        op_thread.start()
+        record["t0"] = time.time()
+        procs.start("camera", "robot", "camera")
+        mission_timeout = frames / opts["fps"] * 2.0 + 60.0
+        _wait(lambda: (monitor.poll(), monitor.max_frame() >= frames - 1)[1], mission_timeout, procs,
+              f"the camera's {frames} frames")
+        procs.stop("camera")
+        record["camera_s"] = time.time() - record["t0"]
+        log.info("%s: camera done (%d frames in %.1f s); draining", name, frames, record["camera_s"])
+
+        t_cam = time.time()
+        calm_since = [None]
+
+        def drained() -> bool:
+            monitor.poll()
+            f = monitor.status.get("filter", {})
+            empty = f.get("stamp", 0) > t_cam and f["counters"].get("outbox_count", 1) == 0
+            quiet = empty and operator.idle()
+            calm_since[0] = (calm_since[0] or time.monotonic()) if quiet else None
+            return calm_since[0] is not None and time.monotonic() - calm_since[0] > 3.0
+
+        try:
+            _wait(drained, opts["drain_timeout"], procs, "the outbox to drain and the operator to finish")
+        except TimeoutError as e:
+            notes.append(f"{name}: {e} (outbox {monitor.status.get('filter', {}).get('counters', {}).get('outbox_count')},"
+                         f" pending {operator.pending}); reported as it stood")
+        record["mission_s"] = time.time() - record["t0"]
+        monitor.poll()
+        stop_operator.set()
+        op_thread.join(opts["operator_delay"] + 10)
+        if use_link:
+            from services.link.control import call
+            try:
+                record["link"] = call(cfg["link"]["control"], "GET", "/status")["counters"]
+            except OSError as e:
+                notes.append(f"link status not read: {e}")
+        try:
+            page = _http_json(ui_url + "/api/scenes?status=all&limit=1000", timeout=10)
+            record["scenes_stored"] = int(page["total"])
+            record["scene_bytes"] = sum((base_dir / s["image"]).stat().st_size for s in page["scenes"]
+                                        if (base_dir / s["image"]).is_file())
+        except (OSError, ValueError) as e:
+            notes.append(f"base scenes not read: {e}")
+    finally:
+        stop_operator.set()
+        procs.stop_all()
+        if monitor is not None:
+            monitor.poll()
+            monitor.close()
+    record["counters"] = {**monitor.status.get("filter", {}).get("counters", {})}
+    record["detector_counters"] = monitor.status.get("detector", {}).get("counters", {})
+    record["trainer_status"] = monitor.trainer
+    record["frame_bytes"] = sum(b for s, (_, b) in monitor.frames.items() if s < frames)
+    record["frames_seen"] = sum(1 for s in monitor.frames if s < frames)
+    record["detections"] = monitor.detections
+    record["decisions"] = operator.records() if operator else []
+    record["ground_truth"] = _mission_gt(replay, pass_len, frames)
+    # the interesting-class boxes of every frame that has one (frame pixels), to tell a detection
+    # on the object from one elsewhere
+    truth = replay_truth(replay)
+    record["frame_truth"] = {str(f): [[*map(float, b), c] for b, c in truth(f)] for f in range(frames) if truth(f)}
+    from eval.mission.report import parse_scores_log
+    log_path = run_dir / "scores.log"
+    record["scores_log"] = parse_scores_log(log_path.read_text()) if log_path.exists() else []
+    record["interesting_classes"] = list(replay.interesting_classes)
+    record["replay_sources"] = sorted({str(replay.dataset.images[s.image_index].path) for s in replay.segments})
+    heads_dir = run_dir / "heads"
+    heads_dir.mkdir(exist_ok=True)
+    record["heads"] = []
+    for i, (t, payload) in enumerate(monitor.heads):
+        (heads_dir / f"{i:04d}.msgpack").write_bytes(payload)
+        record["heads"].append({"t": t - record.get("t0", t), "file": f"heads/{i:04d}.msgpack",
+                                "classes": [c for c in _head_classes(payload) if c]})
+    return record
+
+
+def _head_classes(payload: bytes) -> list[str]:
+    from shared.wire.protocol import HeadUpdate, ProtocolError, decode
+    try:
+        return list(decode(HeadUpdate, payload).slot_names[1:])
+    except ProtocolError:
+        return []
+
+
+def _mission_gt(replay, pass_len: int, frames: int) -> list[int]:
+    from eval.mission.report import mission_ground_truth
+    return mission_ground_truth(replay.interesting_frames(), pass_len, frames)
+
+
+# ---------------------------------------------------------------------------------------------
+# Offline: the held-out AP of every head the robot received
+# ---------------------------------------------------------------------------------------------
+class HeadEvaluator:
+    """The base checkpoint once, the held-out images' box-head features once; AP per head."""
+
+    def __init__(self, checkpoint: str, backbone_weights: str, dataset: str, exclude: set[str], n_images: int,
+                 seed: int = 0):
+        from shared.detection.data import build_eval_cache, load_split
+        from shared.detection.model import last_layer, load_checkpoint
+
+        self.model = load_checkpoint(checkpoint, backbone_weights)
+        self.base_classes = list(last_layer(self.model).class_names)
+        images, names = load_split(dataset, ["valid", "test"])
+        self.novel_all = [c for c in names if c not in self.base_classes]
+        held = [im for im in images if str(Path(im.path)) not in exclude]
+        rng = random.Random(seed)
+        with_novel = [im for im in held if set(im.labels) & set(self.novel_all)]
+        others = [im for im in held if im not in with_novel]
+        rng.shuffle(with_novel)
+        rng.shuffle(others)
+        self.images = (with_novel[: max(1, 2 * n_images // 3)] + others)[:n_images]
+        self.cache = build_eval_cache(self.model, self.images, progress=False)
+
+    def ap(self, head_payload: bytes | None, classes: list[str]) -> dict:
+        from shared.detection.data import coco_ap, predict_from_cache
+        from shared.detection.model import last_layer
+        from shared.detection.headsync import predictor_from_head
+        from shared.wire.protocol import HeadUpdate, decode
+
+        if head_payload is None:
+            pred, version = last_layer(self.model), 0
+        else:
+            msg = decode(HeadUpdate, head_payload)
+            pred, version = predictor_from_head(msg, last_layer(self.model).in_features), msg.version
+        res = coco_ap(self.images, predict_from_cache(self.model, self.cache, pred), pred.slot_names, classes)
+        return {"version": version, **res}
+
+
+def evaluate_heads(record: dict, run_dir: Path, evaluator: HeadEvaluator) -> None:
+    """Fill ``record['ap']`` (novel-class AP per head version, over mission time) and its novel classes."""
+    novel = [c for c in record["interesting_classes"] if c not in evaluator.base_classes]
+    record["novel_classes"] = novel
+    record["ap_images"] = len(evaluator.images)
+    if not novel:
+        record["notes"].append("no novel class in the stream: no AP to measure")
+        return
+    applied = {d[2] for d in record["detections"]} | {record.get("detector_counters", {}).get("head_version", 0)}
+    rows = [{"t": 0.0, "applied": True, **evaluator.ap(None, novel)}]
+    seen = {0}
+    for h in record["heads"]:
+        payload = (run_dir / h["file"]).read_bytes()
+        res = evaluator.ap(payload, novel)
+        if res["version"] in seen:
+            continue
+        seen.add(res["version"])
+        rows.append({"t": h["t"], "applied": res["version"] in applied, "classes": h.get("classes", []), **res})
+    record["ap"] = rows
+
+
+# ---------------------------------------------------------------------------------------------
+# The command
+# ---------------------------------------------------------------------------------------------
+def resolve_options(args, cfg) -> dict:
+    quick = QUICK if args.quick else {}
+    ckpt = cfg["detector"]["checkpoint"] or str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt")
+    dataset = args.dataset or cfg["replay"]["dataset"] or (str(aquarium_dir()) if aquarium_dir().exists() else "")
+    detector, why = True, ""
+    if args.no_detector:
+        detector, why = False, "--no-detector"
+    elif not Path(ckpt).exists():
+        detector, why = False, f"no base detector checkpoint at {ckpt} (the detector and trainer need it)"
+    if not dataset:
+        raise SystemExit("airint eval mission: no data set (give --dataset, or put the aquarium set at "
+                         f"{aquarium_dir()})")
+
+    def pick(name, default):
+        v = getattr(args, name)
+        return v if v is not None else quick.get(name, default)
+
+    return {"dataset": str(Path(dataset).resolve()), "max_images": pick("max_images", 60),
+            "passes": max(1, pick("passes", 2)), "fps": pick("fps", 5.0),
+            "operator_delay": pick("operator_delay", 2.0), "eval_images": pick("eval_images", 100),
+            "ratio": args.ratio if args.ratio is not None else cfg["trainer"]["ratio"],
+            "target_ratio": args.target_ratio, "detector": detector, "why_no_detector": why,
+            "checkpoint": str(Path(ckpt).resolve()) if detector else "", "quick": bool(args.quick),
+            "startup_timeout": args.startup_timeout, "drain_timeout": args.drain_timeout}
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def run(args, cfg) -> int:
+    from services.runtime import limit_threads
+    from shared.logs import setup_logging
+    from eval.mission.report import write_report
+
+    setup_logging("eval-mission", cfg["runtime"]["log_level"])
+    limit_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = resolve_options(args, cfg)
+    # SIGTERM (a CI timeout, `kill`) unwinds like Ctrl-C, so every run's `finally` stops its processes
+    signal.signal(signal.SIGTERM, _interrupt)
+    records, failed = [], []
+    for profile in args.link:
+        for k in args.k:
+            for seed in args.seeds:
+                name = f"{profile}-k{k}-s{seed}"
+                opts = {**base, "link": profile, "k": k, "seed": seed}
+                run_dir = out / "runs" / name
+                log.info("run %s (%s)", name, ", ".join(f"{a}={opts[a]}" for a in ("max_images", "passes", "fps",
+                                                                                    "operator_delay", "detector")))
+                try:
+                    rec = run_once(name, run_dir, opts, cfg)
+                except (RuntimeError, TimeoutError, OSError) as e:
+                    log.error("run %s failed: %s (logs in %s)", name, e, run_dir / "logs")
+                    failed.append(f"run {name} failed: {str(e).splitlines()[0]} (logs in {run_dir / 'logs'})")
+                    continue
+                (run_dir / "record.json").write_text(json.dumps(rec, default=float))
+                records.append((rec, run_dir))
+    if not records:
+        print("airint eval mission: every run failed:\n" + "\n".join(failed), file=sys.stderr)
+        return 1
+    records[0][0]["notes"].extend(failed)
+    if base["detector"]:
+        exclude = {s for rec, _ in records for s in rec["replay_sources"]}
+        log.info("held-out AP of the recorded heads (%d images)", base["eval_images"])
+        evaluator = HeadEvaluator(base["checkpoint"], cfg["backbone"]["weights"], base["dataset"], exclude,
+                                  base["eval_images"])
+        for rec, run_dir in records:
+            evaluate_heads(rec, run_dir, evaluator)
+            (run_dir / "record.json").write_text(json.dumps(rec, default=float))
+    argv = sys.argv[sys.argv.index("mission") + 1:] if "mission" in sys.argv else []
+    header = (f"`airint eval mission {' '.join(argv)}` on "
+              f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; stream {Path(base['dataset']).name}, "
+              f"{base['max_images']} source images x {base['passes']} passes at {base['fps']:g} fps; "
+              f"operator delay {base['operator_delay']:g} s; trainer r = {base['ratio']:g}; "
+              f"detector {'on' if base['detector'] else 'off (' + base['why_no_detector'] + ')'}; "
+              f"{os.cpu_count()} CPU cores, 1 torch thread per service.")
+    report = write_report(out, [rec for rec, _ in records], header=header)
+    print((out / "summary.md").read_text())
+    print(f"airint eval mission: report in {out}/ (summary.md, tables.json, {len(report['plots'])} plots)"
+          + (f"; {len(failed)} run(s) failed" if failed else ""))
+    return 1 if failed else 0

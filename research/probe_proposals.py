@@ -1,0 +1,78 @@
+"""How many of the novel classes' objects does the RPN propose, and what do more proposals cost?
+
+A research probe, not part of the product (docs/detector.md, "More proposals"). For each number
+of RPN proposals per frame (``detector.proposals`` on the robot) it reports the share of the
+novel classes' instances in the valid+test photos that some proposal covers at IoU >= 0.5 (the
+base RPN never learnt their objectness, and no last layer can box an object with no proposal on
+it), and the base checkpoint's whole inference time per photo on one thread.
+
+    .venv/bin/python research/probe_proposals.py --proposals 150 300 600 1000
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torchvision.models.detection.image_list import ImageList  # noqa: E402
+from torchvision.ops import box_iou  # noqa: E402
+
+from shared.detection.boxes import ON_INSTANCE_IOU  # noqa: E402
+from shared.detection.data import load_split, read_bgr, transformed_input  # noqa: E402
+from shared.detection.model import imagenet_rgb_tensor, load_checkpoint, set_test_proposals  # noqa: E402
+from shared.paths import REPO_ROOT, aquarium_dir  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", default=str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"))
+    ap.add_argument("--dataset", default="", help="YOLO data set (default ../shared/data/aquarium)")
+    ap.add_argument("--novel", default="puffin,starfish,stingray")
+    ap.add_argument("--proposals", type=int, nargs="+", default=[150, 300, 600, 1000])
+    ap.add_argument("--timing-images", type=int, default=30, help="photos timed per setting (twice; the second pass counts)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    novel = [c.strip() for c in args.novel.split(",") if c.strip()]
+    model = load_checkpoint(args.checkpoint).eval()
+    photos, _ = load_split(args.dataset or str(aquarium_dir()), ["valid", "test"], keep=novel)
+    photos = [im for im in photos if len(im.boxes)]
+    covered = {n: {c: [0, 0] for c in novel} for n in args.proposals}
+    with torch.inference_mode():
+        for im in photos:
+            x, gt, _ = transformed_input(model, read_bgr(im.path), np.asarray(im.boxes, np.float32))
+            fm = {"0": model.backbone(x)}
+            il = ImageList(x, [tuple(x.shape[-2:])])
+            for n in args.proposals:
+                set_test_proposals(model, n)
+                props = model.rpn(il, fm)[0][0]
+                best = box_iou(gt, props).max(1)[0] if len(props) else torch.zeros(len(gt))
+                for j, c in enumerate(im.labels):
+                    covered[n][c][1] += 1
+                    covered[n][c][0] += int(best[j] >= ON_INSTANCE_IOU)
+        timed = [imagenet_rgb_tensor(read_bgr(im.path)) for im in photos[: args.timing_images]]
+        ms = {}
+        for n in args.proposals:
+            set_test_proposals(model, n)
+            for _ in range(2):  # the first pass warms up
+                t0 = time.perf_counter()
+                for t in timed:
+                    model([t])
+                ms[n] = (time.perf_counter() - t0) / len(timed) * 1000
+    print(f"{len(photos)} valid+test photos with {', '.join(novel)}; inference timed on {len(timed)} of them, 1 thread")
+    print("| proposals | " + " | ".join(f"{c} instances covered" for c in novel) + " | ms/photo | vs the first row |")
+    print("|---:|" + "---:|" * (len(novel) + 2))
+    for n in args.proposals:
+        cells = [f"{a / b:.0%} of {b}" for a, b in (covered[n][c] for c in novel)]
+        print(f"| {n} | " + " | ".join(cells) + f" | {ms[n]:.0f} | {ms[n] / ms[args.proposals[0]]:.2f}x |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

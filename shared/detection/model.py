@@ -1,0 +1,489 @@
+"""The few-shot detector: torchvision Faster R-CNN assembled from named parts (TFA architecture).
+
+Parts, each a module you can swap (torchvision's ``FasterRCNN(backbone, box_predictor=...)``):
+
+* ``model.backbone.features`` - ImageNet MobileNetV2 ``features`` (fetched at setup), with block
+  13's output joined to the last map (:class:`SkipFeatures`, ``skip_block``); base training's
+  second stage tunes the last stage (blocks >= ``model.tuned_from``), which the checkpoint then
+  carries; frozen in fine-tuning;
+* ``model.backbone.reduce``   - 1x1 conv 1376 -> 256 + ReLU: a whitened PCA of those features,
+  fixed in base training (:func:`set_pca_reduction`), or learned (``--reduce learned``);
+* ``model.rpn``, ``model.roi_heads.box_head`` - trained in base training, then frozen;
+* ``model.roi_heads.box_predictor`` - :class:`CosineBoxPredictor`, TFA's last layer: scaled cosine
+  classifier (scale 20) + class-specific box regression. The only part fine-tuning trains.
+
+"Freeze all but the last layer" is :func:`freeze_all_but_last_layer` - one line.
+
+Slots of the last layer: ``0`` background, ``1..B`` base classes, then a novel capacity (default
+10) that :meth:`CosineBoxPredictor.grow` extends when it is used up. Unused slots are masked to a
+very negative logit, so they never win.
+
+The model id is a hash of everything frozen (:func:`model_id`): a head is only applied to a model
+with the same id.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+import torch.nn.functional as F
+from torchvision.models.detection import FasterRCNN
+from torchvision.models.detection.faster_rcnn import TwoMLPHead
+from torchvision.models.detection.rpn import AnchorGenerator
+from torchvision.models.detection.transform import GeneralizedRCNNTransform
+from torchvision.ops import MultiScaleRoIAlign
+
+from shared.vision.weights import load_imagenet_features
+
+CHECKPOINT_FORMAT = 1
+BACKGROUND = "__background__"
+UNUSED_LOGIT = -1e4  # unused slots: softmax gives exactly 0, they never win
+
+
+@dataclass
+class DetectorConfig:
+    """Everything that shapes the frozen part of the model (and therefore its id)."""
+
+    input_size: int = 320
+    backbone_stride: int = 16          # 32 = MobileNetV2 as is; 16 = last stage dilated (20x20 map at 320 px)
+    skip_block: int = 14               # features[:14]'s output (96 ch, stride 16) joins the last map; 0 = off
+    reduced_channels: int = 256
+    representation_size: int = 512
+    roi_output_size: int = 7
+    anchor_sizes: tuple = (16, 32, 64, 128, 256)
+    aspect_ratios: tuple = (0.5, 1.0, 2.0)
+    rpn_pre_nms_test: int = 300
+    rpn_post_nms_test: int = 150
+    rpn_pre_nms_train: int = 1000
+    rpn_post_nms_train: int = 500
+    box_score_thresh: float = 0.05
+    box_detections_per_img: int = 50
+    box_batch_size_per_image: int = 128
+    cosine_scale: float = 20.0
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DetectorConfig":
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in cls.__dataclass_fields__}
+        kw.setdefault("skip_block", 0)  # checkpoints from before the skip connection
+        return cls(**kw)
+
+
+def dilate_last_stage(features: nn.Module, start: int = 14) -> nn.Module:
+    """Stride 32 -> 16: the last stride-2 conv gets stride 1, the 3x3 convs after it dilation 2.
+
+    The ImageNet weights stay valid (DeepLab's trick); small objects get a 2x finer RoI grid.
+    """
+    if getattr(features, "dilated_stride16", False):
+        return features  # already done (a module shared between models)
+    d = 1
+    for block in list(features)[start:]:
+        for m in block.modules():
+            if isinstance(m, nn.Conv2d) and m.kernel_size == (3, 3):
+                if m.stride == (2, 2):
+                    m.stride, d = (1, 1), 2
+                    m.dilation, m.padding = (1, 1), (1, 1)
+                else:
+                    m.dilation, m.padding = (d, d), (d, d)
+    features.dilated_stride16 = True
+    return features
+
+
+class SkipFeatures(nn.Sequential):
+    """MobileNetV2 ``features`` whose output also carries block ``tap``'s output (same stride).
+
+    The last stage's 1280 channels are tuned to ImageNet's whole-image classes; block 13's 96
+    mid-level channels localise better. Same children and keys as the plain ``features``, so the
+    ImageNet weights load unchanged. Validation AP50 of the base model rose from 1.4-2.8 to 6.0
+    with them (docs/detector.md).
+    """
+
+    def __init__(self, features: nn.Sequential, tap: int):
+        super().__init__(*features.children())
+        self.tap = int(tap)
+        self.dilated_stride16 = getattr(features, "dilated_stride16", False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x, mid = run_blocks(self, x, 0, len(self))
+        return torch.cat([mid, x], 1)
+
+
+def run_blocks(features: nn.Sequential, x: torch.Tensor, start: int, stop: int,
+               mid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Blocks ``start..stop-1`` of MobileNetV2 ``features``: ``(output, the skip tap's input)``.
+
+    The tap's input is ``mid`` unless the tap lies in the range (plain features: no tap). Base
+    training's second stage runs the tuned blocks from cached inputs with it.
+    """
+    tap = getattr(features, "tap", None)
+    for i in range(start, stop):
+        if i == tap:
+            mid = x
+        x = features[i](x)
+    return x, mid
+
+
+def feature_channels(features: nn.Module) -> int:
+    with torch.no_grad():
+        return int(features.eval()(torch.zeros(1, 3, 64, 64)).shape[1])
+
+
+class ReducedBackbone(nn.Module):
+    """ImageNet MobileNetV2 features (1280 ch, + 96 with the skip) + 1x1 conv to ``out_channels``."""
+
+    def __init__(self, features: nn.Module, out_channels: int = 256):
+        super().__init__()
+        self.features = features
+        self.reduce = nn.Sequential(nn.Conv2d(feature_channels(features), out_channels, 1), nn.ReLU(inplace=True))
+        self.out_channels = out_channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.reduce(self.features(x))
+
+
+@torch.no_grad()
+def set_pca_reduction(reduce: nn.Sequential, cubes: Sequence[torch.Tensor], max_vectors: int = 200_000) -> float:
+    """Make the 1x1 reduction a fixed, whitened PCA of the frozen ImageNet features.
+
+    ``cubes``: feature cubes (1280, H, W) of training images. Half the output channels are the top
+    principal components and half their negatives, so the ReLU after the conv keeps all of them
+    (``x = relu(x) - relu(-x)``). Nothing below RoIAlign is then trained, so base training never
+    runs RoIAlign's (single-threaded, slow) backward, and the box head sees what varies most in
+    the features rather than a map shaped by the RPN's objectness alone. Returns the fraction of
+    the features' variance kept.
+    """
+    conv = reduce[0]
+    k = conv.out_channels // 2
+    step = max(1, sum(c[0].numel() for c in cubes) // max_vectors)
+    x = torch.cat([c.float().flatten(1).t() for c in cubes])[::step].double()
+    mean = x.mean(0)
+    cov = (x - mean).t() @ (x - mean) / max(1, len(x) - 1)
+    lam, vec = torch.linalg.eigh(cov)                     # ascending
+    lam, vec = lam.flip(0).clamp_min(1e-8), vec.flip(1)
+    p = vec[:, :k].t() / lam[:k].sqrt()[:, None]           # whitened: unit variance per component
+    w = torch.cat([p, -p])
+    conv.weight.copy_(w[:, :, None, None].to(conv.weight))
+    conv.bias.copy_((-(w @ mean)).to(conv.bias))
+    return float(lam[:k].sum() / lam.sum())
+
+
+class CosineBoxPredictor(nn.Module):
+    """TFA's last layer: ``scale * cos(x, w_c)`` for every slot + class-specific box deltas.
+
+    ``slot_names[i]`` names slot ``i`` (``""`` = unused); ``active`` masks the used slots.
+    """
+
+    def __init__(self, in_features: int, class_names: Sequence[str], novel_capacity: int = 10,
+                 scale: float = 20.0):
+        super().__init__()
+        n = 1 + len(class_names) + int(novel_capacity)
+        self.in_features = int(in_features)
+        self.scale = float(scale)
+        self.cls_weight = nn.Parameter(torch.randn(n, in_features) * 0.01)
+        self.bbox_pred = nn.Linear(in_features, n * 4)
+        nn.init.normal_(self.bbox_pred.weight, std=0.001)
+        nn.init.zeros_(self.bbox_pred.bias)
+        self.slot_names: list[str] = [BACKGROUND, *class_names] + [""] * int(novel_capacity)
+        self.register_buffer("active", torch.tensor([bool(s) for s in self.slot_names]))
+
+    @property
+    def num_slots(self) -> int:
+        return len(self.slot_names)
+
+    @property
+    def class_names(self) -> list[str]:
+        """Used class names in slot order (background excluded)."""
+        return [s for s in self.slot_names[1:] if s]
+
+    def slot_of(self, name: str) -> int | None:
+        return self.slot_names.index(name) if name in self.slot_names else None
+
+    def free_slots(self) -> int:
+        return sum(1 for s in self.slot_names if not s)
+
+    def add_class(self, name: str, weight: torch.Tensor | None = None, copy_regression: bool = True) -> int:
+        """Put class ``name`` into the first unused slot (growing if none is free); return the slot.
+
+        ``weight``: its cosine weight (imprinting); None keeps the slot's random init (TFA).
+        ``copy_regression``: start its box regression from the mean of the used classes' (else
+        small random, as TFA).
+        """
+        if not name or name == BACKGROUND:
+            raise ValueError(f"bad class name {name!r}")
+        if name in self.slot_names:
+            return self.slot_names.index(name)
+        if self.free_slots() == 0:
+            self.grow(max(1, self.num_slots - 1 - len(self.class_names) or 10))
+        slot = self.slot_names.index("")
+        self.slot_names[slot] = name
+        with torch.no_grad():
+            self.active[slot] = True
+            if weight is not None:
+                self.cls_weight[slot] = weight.to(self.cls_weight)
+            # class-specific regression of a new class starts from the mean of the used classes
+            used = [i for i, s in enumerate(self.slot_names) if s and i not in (0, slot)]
+            w = self.bbox_pred.weight.view(self.num_slots, 4, -1)
+            b = self.bbox_pred.bias.view(self.num_slots, 4)
+            if used and copy_regression:
+                w[slot] = w[used].mean(0)
+                b[slot] = b[used].mean(0)
+            else:
+                w[slot] = torch.randn_like(w[slot]) * 0.001
+                b[slot] = 0.0
+        return slot
+
+    def remove_class(self, name: str) -> int:
+        """Free ``name``'s slot (its rows back to a random init); returns the slot. For evaluation:
+        a class the base model was trained on, learned again from a few shots like a new one."""
+        slot = self.slot_of(name)
+        if slot is None or slot == 0:
+            raise ValueError(f"no class {name!r} to remove")
+        with torch.no_grad():
+            self.slot_names[slot] = ""
+            self.active[slot] = False
+            self.cls_weight[slot].normal_(0, 0.01)
+            self.bbox_pred.weight.view(self.num_slots, 4, -1)[slot].normal_(0, 0.001)
+            self.bbox_pred.bias.view(self.num_slots, 4)[slot].zero_()
+        return slot
+
+    def grow(self, extra: int = 10) -> None:
+        """Add ``extra`` unused slots (the paper's capacity was fixed; ours is not)."""
+        extra = int(extra)
+        if extra <= 0:
+            return
+        d = self.in_features
+        with torch.no_grad():
+            w = torch.cat([self.cls_weight.data, torch.randn(extra, d) * 0.01])
+            bw = torch.cat([self.bbox_pred.weight.data, torch.zeros(extra * 4, d)])
+            bb = torch.cat([self.bbox_pred.bias.data, torch.zeros(extra * 4)])
+        self.cls_weight = nn.Parameter(w)
+        self.bbox_pred = nn.Linear(d, w.shape[0] * 4)
+        self.bbox_pred.weight = nn.Parameter(bw)
+        self.bbox_pred.bias = nn.Parameter(bb)
+        self.slot_names += [""] * extra
+        self.active = torch.cat([self.active, torch.zeros(extra, dtype=torch.bool)])
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = x.flatten(1)
+        cos = F.normalize(x, dim=1) @ F.normalize(self.cls_weight, dim=1).t()
+        logits = (self.scale * cos).masked_fill(~self.active, UNUSED_LOGIT)
+        return logits, self.bbox_pred(x)
+
+
+def imagenet_rgb_tensor(bgr: np.ndarray) -> torch.Tensor:
+    """BGR uint8 (H, W, 3) -> RGB float (3, H, W) in [0, 1]; the model's transform normalises."""
+    if not isinstance(bgr, np.ndarray) or bgr.dtype != np.uint8 or bgr.ndim != 3:
+        raise ValueError("expected a BGR uint8 image (H, W, 3)")
+    return torch.from_numpy(np.ascontiguousarray(bgr[:, :, ::-1].transpose(2, 0, 1))).float().div_(255.0)
+
+
+def build_detector(class_names: Sequence[str], novel_capacity: int = 10, config: DetectorConfig | None = None,
+                   backbone_weights: str | nn.Module | None = "local") -> FasterRCNN:
+    """Assemble the detector from its parts. ``backbone_weights=None`` -> random features (tests)."""
+    cfg = config or DetectorConfig()
+    if isinstance(backbone_weights, nn.Module):
+        features = backbone_weights
+    elif backbone_weights is None:
+        from torchvision.models import mobilenet_v2
+        features = mobilenet_v2(weights=None).features
+    else:
+        features = load_imagenet_features(backbone_weights)
+    if isinstance(features, SkipFeatures):  # another model's features: re-tap below
+        plain = nn.Sequential(*features.children())
+        plain.dilated_stride16 = features.dilated_stride16
+        features = plain
+    if cfg.backbone_stride == 16:
+        features = dilate_last_stage(features)
+    elif cfg.backbone_stride != 32:
+        raise ValueError(f"backbone_stride must be 16 or 32, got {cfg.backbone_stride}")
+    if cfg.skip_block:
+        if cfg.backbone_stride != 16:
+            raise ValueError("skip_block needs backbone_stride 16 (block 13 and the dilated last stage share it)")
+        if not 1 <= cfg.skip_block < len(features):
+            raise ValueError(f"skip_block must be in 1..{len(features) - 1}, got {cfg.skip_block}")
+        features = SkipFeatures(features, cfg.skip_block)
+    backbone = ReducedBackbone(features, cfg.reduced_channels)
+    anchors = AnchorGenerator(sizes=(tuple(cfg.anchor_sizes),), aspect_ratios=(tuple(cfg.aspect_ratios),))
+    roi_pool = MultiScaleRoIAlign(featmap_names=["0"], output_size=cfg.roi_output_size, sampling_ratio=2)
+    box_head = TwoMLPHead(cfg.reduced_channels * cfg.roi_output_size ** 2, cfg.representation_size)
+    predictor = CosineBoxPredictor(cfg.representation_size, class_names, novel_capacity, cfg.cosine_scale)
+    model = FasterRCNN(
+        backbone, num_classes=None, rpn_anchor_generator=anchors, box_roi_pool=roi_pool, box_head=box_head,
+        box_predictor=predictor, min_size=cfg.input_size, max_size=cfg.input_size,
+        rpn_pre_nms_top_n_train=cfg.rpn_pre_nms_train, rpn_post_nms_top_n_train=cfg.rpn_post_nms_train,
+        rpn_pre_nms_top_n_test=cfg.rpn_pre_nms_test, rpn_post_nms_top_n_test=cfg.rpn_post_nms_test,
+        box_score_thresh=cfg.box_score_thresh, box_detections_per_img=cfg.box_detections_per_img,
+        box_batch_size_per_image=cfg.box_batch_size_per_image)
+    # square input of input_size x input_size (boxes are mapped back per axis by postprocess)
+    model.transform = GeneralizedRCNNTransform(cfg.input_size, cfg.input_size, [0.485, 0.456, 0.406],
+                                               [0.229, 0.224, 0.225], fixed_size=(cfg.input_size, cfg.input_size))
+    model.config = cfg
+    return model
+
+
+def last_layer(model: FasterRCNN) -> CosineBoxPredictor:
+    return model.roi_heads.box_predictor
+
+
+def freeze_all_but_last_layer(model: FasterRCNN) -> None:
+    """Fine-tuning: backbone, RPN and box head frozen; only the cosine last layer trains."""
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in last_layer(model).parameters():
+        p.requires_grad_(True)
+
+
+def frozen_state(model: FasterRCNN) -> dict[str, torch.Tensor]:
+    """Every tensor outside the last layer (what the model id hashes)."""
+    return {k: v for k, v in model.state_dict().items() if not k.startswith("roi_heads.box_predictor.")}
+
+
+def model_id(model: FasterRCNN) -> str:
+    """sha256 (first 16 hex digits) of the config and every frozen tensor, in key order.
+
+    A model whose BatchNorms were folded (:func:`fold_batchnorm`) keeps the id it had before.
+    """
+    if getattr(model, "folded_from_id", None):
+        return model.folded_from_id
+    h = hashlib.sha256()
+    h.update(repr(sorted(model.config.to_dict().items())).encode())
+    for k, v in sorted(frozen_state(model).items()):
+        h.update(k.encode())
+        h.update(str(tuple(v.shape)).encode())
+        h.update(v.detach().to(torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def fold_batchnorm(model: FasterRCNN) -> int:
+    """Fold each BatchNorm of the backbone's MobileNetV2 features into the conv before it.
+
+    For inference only (the robot's detector): the features are frozen and their BatchNorms
+    use fixed statistics, so ``conv -> BN`` is one conv with rescaled weights and a bias. The
+    detections are the same up to float rounding, and a frame takes about 6 % less time on one
+    CPU thread (`make bench`). The model keeps its model id, so heads still apply; it can no
+    longer be trained or saved. Returns the number of BatchNorms folded.
+    """
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    if getattr(model, "folded_from_id", None):
+        return 0
+    ident = model_id(model)
+    features = model.backbone.features.eval()
+    folded = 0
+    for seq in [m for m in features.modules() if isinstance(m, nn.Sequential)]:
+        kids = list(seq.children())
+        for i in range(len(kids) - 1):
+            if isinstance(kids[i], nn.Conv2d) and isinstance(kids[i + 1], nn.BatchNorm2d):
+                seq[i] = fuse_conv_bn_eval(kids[i], kids[i + 1])
+                seq[i + 1] = nn.Identity()
+                folded += 1
+    for p in features.parameters():
+        p.requires_grad_(False)
+    model.folded_from_id = ident
+    return folded
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoint: everything but the ImageNet features (fetched at setup; the blocks base training
+# tuned are stored), fp16
+# ---------------------------------------------------------------------------------------------
+def stored_key(model: FasterRCNN, key: str) -> bool:
+    """Whether the checkpoint holds tensor ``key``: everything but the ImageNet features, except
+    the MobileNetV2 blocks that base training tuned (``model.tuned_from``: blocks >= it; 0 = none)."""
+    if not key.startswith("backbone.features."):
+        return True
+    start = getattr(model, "tuned_from", 0)
+    return bool(start) and int(key.split(".")[2]) >= start
+
+
+def save_checkpoint(model: FasterRCNN, path: str | Path, meta: dict | None = None, dtype=torch.float16) -> Path:
+    if getattr(model, "folded_from_id", None):
+        raise ValueError("a model with folded BatchNorms (fold_batchnorm) is for inference only: save the original")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: (v.to(dtype) if v.is_floating_point() else v)
+             for k, v in model.state_dict().items() if stored_key(model, k)}
+    pred = last_layer(model)
+    blob = {"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(), "slot_names": list(pred.slot_names),
+            "state": state, "meta": dict(meta or {}), "tuned_from": int(getattr(model, "tuned_from", 0))}
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+def load_checkpoint(path: str | Path, backbone_weights: str | nn.Module | None = "local") -> FasterRCNN:
+    """Base checkpoint + ImageNet features -> an eval-mode fp32 detector with ``model.meta``."""
+    blob = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if blob.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: checkpoint format {blob.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    cfg = DetectorConfig.from_dict(blob["config"])
+    slots = blob["slot_names"]
+    base = [s for s in slots[1:] if s]
+    model = build_detector(base, novel_capacity=0, config=cfg, backbone_weights=backbone_weights)
+    pred = last_layer(model)
+    pred.grow(len(slots) - pred.num_slots)
+    pred.slot_names = list(slots)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in blob["state"].items()}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    model.tuned_from = int(blob.get("tuned_from", 0))  # the ImageNet blocks >= it came from the file
+    missing = [k for k in missing if stored_key(model, k)]
+    if missing or unexpected:
+        raise ValueError(f"{path}: checkpoint does not fit the model (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    model.meta = blob.get("meta", {})
+    return model.eval()
+
+
+# ---------------------------------------------------------------------------------------------
+# Inference helpers
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Detection:
+    box: list[float]
+    label: str
+    score: float
+
+
+def set_test_proposals(model: FasterRCNN, n: int) -> int:
+    """RPN proposals per image at inference (0: keep the checkpoint's); returns the number in use.
+
+    Only the robot's side changes: the boxes' features, and so the model id and the heads, stay the
+    same. More proposals find more objects of the taught classes, whose objectness the base RPN
+    never learnt, and cost time in RoIAlign and the box head's first layer (docs/detector.md).
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"proposals must be a whole number >= 0 (0 = the checkpoint's), got {n!r}")
+    rpn = model.rpn
+    if n:
+        rpn._post_nms_top_n["testing"] = n
+        rpn._pre_nms_top_n["testing"] = max(model.config.rpn_pre_nms_test, 2 * n)
+    return rpn._post_nms_top_n["testing"]
+
+
+@torch.inference_mode()
+def detect(model: FasterRCNN, bgr: np.ndarray, score_thresh: float = 0.3) -> list[Detection]:
+    """Boxes in the frame's pixels, labels by slot name, scores >= ``score_thresh``."""
+    model.eval()
+    out = model([imagenet_rgb_tensor(bgr)])[0]
+    names = last_layer(model).slot_names
+    dets = []
+    for b, l, s in zip(out["boxes"].tolist(), out["labels"].tolist(), out["scores"].tolist()):
+        if s >= score_thresh and names[l]:
+            dets.append(Detection([float(c) for c in b], names[l], float(s)))
+    return dets
+
+
+def read_bgr(path: str | Path) -> np.ndarray:
+    img = cv2.imdecode(np.fromfile(str(path), dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None:
+        raise ValueError(f"{path}: not a readable image")
+    return img

@@ -1,0 +1,532 @@
+"""The wire contract between robot and base: key expressions and message types.
+
+Every message is a msgpack map carrying ``v`` (schema version) and ``type``. ``decode`` checks
+the version, the type, every field's type, the required fields and their sizes, and raises
+:class:`ProtocolError` naming the field, so a service logs and counts a bad message instead of
+dying from it. docs/protocol.md is the human-readable version of this module.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import msgpack
+
+SCHEMA_VERSION = 1
+MAX_JPEG_BYTES = 8 * 1024 * 1024
+MAX_PAYLOAD_BYTES = MAX_JPEG_BYTES + 256 * 1024  # a JPEG plus generous room for the other fields
+MAX_STR = 256
+MAX_LIST = 256
+MAX_BOXES = 100
+
+ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+# Second chunks of the key space that are not robots; a robot with such an id would collide.
+RESERVED_IDS = frozenset({"alive", "base", "model"})
+
+
+class ProtocolError(ValueError):
+    """A message that does not follow the contract. ``str(e)`` says which field and why."""
+
+
+def check_id(name: str, value: Any) -> str:
+    """Ids become key chunks, so they must not contain ``/``, ``*`` or ``$``."""
+    if not isinstance(value, str) or not ID_PATTERN.match(value):
+        raise ProtocolError(f"{name}: {value!r} is not an id of 1-64 characters [A-Za-z0-9_-]")
+    return value
+
+
+def check_robot_id(name: str, value: Any) -> str:
+    """A robot id is an id that does not collide with the other second chunks of the key space."""
+    check_id(name, value)
+    if value in RESERVED_IDS:
+        raise ProtocolError(f"{name}: {value!r} is reserved (key space: {sorted(RESERVED_IDS)})")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# Key expressions
+# ---------------------------------------------------------------------------------------------
+class Keys:
+    """Every key expression of the system, under one configurable prefix."""
+
+    def __init__(self, prefix: str = "airint"):
+        if not prefix or any(c in prefix for c in "*$?#") or prefix.startswith("/") or prefix.endswith("/"):
+            raise ValueError(f"bad key prefix {prefix!r}")
+        self.prefix = prefix
+
+    # robot -> robot services (robot-local)
+    def frame(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/frame"
+
+    # robot -> base
+    def scene(self, robot: str, seq: int) -> str:
+        return f"{self.prefix}/{robot}/scene/{seq}"
+
+    def scenes(self, robot: str = "*") -> str:
+        """All scenes of one robot, or of every robot with the default ``*``."""
+        return f"{self.prefix}/{robot}/scene/**"
+
+    def status(self, robot: str = "*") -> str:
+        return f"{self.prefix}/{robot}/status"
+
+    # base -> robot
+    def scene_ack(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/scene-ack"
+
+    def feedback(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/feedback"
+
+    # robot -> base
+    def feedback_ack(self, robot: str = "*") -> str:
+        """The filter's cumulative ack of applied verdicts; ``*``: every robot's (the UI listens)."""
+        return f"{self.prefix}/{robot}/feedback-ack"
+
+    # base -> trainer
+    def annotation(self) -> str:
+        return f"{self.prefix}/base/annotation"
+
+    # detector weight sync and detections (detector issue)
+    def head(self) -> str:
+        """The trainer's last layer (put on change, and answered as a query)."""
+        return f"{self.prefix}/model/head"
+
+    def detections(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/detections"
+
+    def trainer_status(self) -> str:
+        return f"{self.prefix}/base/trainer/status"
+
+    # liveliness tokens
+    def alive(self, robot: str, service: str) -> str:
+        return f"{self.prefix}/alive/{robot}/{service}"
+
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    def parse_alive(self, key: str) -> tuple[str, str] | None:
+        """``airint/alive/{robot}/{service}`` -> ``(robot, service)``; None if not such a key."""
+        parts = str(key).split("/")
+        head = self.prefix.split("/")
+        if len(parts) != len(head) + 3 or parts[: len(head)] != head or parts[len(head)] != "alive":
+            return None
+        return parts[-2], parts[-1]
+
+    def parse_scene(self, key: str) -> tuple[str, int] | None:
+        """``airint/{robot}/scene/{seq}`` -> ``(robot, seq)``; None if not such a key."""
+        parts = str(key).split("/")
+        head = self.prefix.split("/")
+        if len(parts) != len(head) + 3 or parts[: len(head)] != head or parts[-2] != "scene":
+            return None
+        try:
+            return parts[-3], int(parts[-1])
+        except ValueError:
+            return None
+
+
+# ---------------------------------------------------------------------------------------------
+# Field validation
+# ---------------------------------------------------------------------------------------------
+def _check_str(name: str, v: Any, max_len: int = MAX_STR) -> str:
+    if not isinstance(v, str):
+        raise ProtocolError(f"{name}: expected a string, got {type(v).__name__}")
+    if len(v) > max_len:
+        raise ProtocolError(f"{name}: {len(v)} characters, at most {max_len} allowed")
+    return v
+
+
+def _check_int(name: str, v: Any, lo: int | None = 0, hi: int | None = 2**63 - 1) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ProtocolError(f"{name}: expected an integer, got {type(v).__name__}")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise ProtocolError(f"{name}: {v} out of range [{lo}, {hi}]")
+    return v
+
+
+def _check_float(name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ProtocolError(f"{name}: expected a number, got {type(v).__name__}")
+    if not math.isfinite(v):
+        raise ProtocolError(f"{name}: {v} is not finite")
+    return float(v)
+
+
+def _check_jpeg(name: str, v: Any) -> bytes:
+    if not isinstance(v, (bytes, bytearray)):
+        raise ProtocolError(f"{name}: expected bytes, got {type(v).__name__}")
+    if len(v) > MAX_JPEG_BYTES:
+        raise ProtocolError(f"{name}: {len(v)} bytes, at most {MAX_JPEG_BYTES} allowed")
+    if len(v) < 4 or v[:2] != b"\xff\xd8":
+        raise ProtocolError(f"{name}: not a JPEG (no SOI marker)")
+    return bytes(v)
+
+
+def _check_box(name: str, v: Any) -> dict:
+    if not isinstance(v, dict):
+        raise ProtocolError(f"{name}: expected a map, got {type(v).__name__}")
+    box = v.get("box")
+    if not isinstance(box, (list, tuple)) or len(box) != 4:
+        raise ProtocolError(f"{name}.box: expected [x1, y1, x2, y2]")
+    x1, y1, x2, y2 = (_check_float(f"{name}.box[{i}]", c) for i, c in enumerate(box))
+    if not (x2 > x1 and y2 > y1):
+        raise ProtocolError(f"{name}.box: needs x2 > x1 and y2 > y1, got {[x1, y1, x2, y2]}")
+    out = {"box": [x1, y1, x2, y2], "label": _check_str(f"{name}.label", v.get("label"), 64)}
+    if not out["label"]:
+        raise ProtocolError(f"{name}.label: empty")
+    out["score"] = _check_float(f"{name}.score", v.get("score", 1.0))
+    return out
+
+
+def _check_boxes(name: str, v: Any) -> list:
+    if not isinstance(v, (list, tuple)):
+        raise ProtocolError(f"{name}: expected a list, got {type(v).__name__}")
+    if len(v) > MAX_BOXES:
+        raise ProtocolError(f"{name}: {len(v)} boxes, at most {MAX_BOXES} allowed")
+    return [_check_box(f"{name}[{i}]", b) for i, b in enumerate(v)]
+
+
+def _check_counters(name: str, v: Any) -> dict:
+    if not isinstance(v, dict):
+        raise ProtocolError(f"{name}: expected a map, got {type(v).__name__}")
+    if len(v) > MAX_LIST:
+        raise ProtocolError(f"{name}: {len(v)} entries, at most {MAX_LIST} allowed")
+    out = {}
+    for k, x in v.items():
+        _check_str(f"{name} key", k, 64)
+        if isinstance(x, str):
+            out[k] = _check_str(f"{name}.{k}", x)
+        else:
+            out[k] = _check_float(f"{name}.{k}", x)
+    return out
+
+
+MAX_SLOTS = 1024
+MAX_HEAD_TENSOR_BYTES = 4 * 1024 * 1024  # a head of 20 classes is ~0.15 MB; growth has room
+TENSOR_DTYPES = {"float16": 2, "float32": 4, "bool": 1, "int64": 8}
+
+
+def _check_names(name: str, v: Any) -> list:
+    """A list of short strings (class names in slot order; ``""`` marks an unused slot)."""
+    if not isinstance(v, (list, tuple)):
+        raise ProtocolError(f"{name}: expected a list, got {type(v).__name__}")
+    if len(v) > MAX_SLOTS:
+        raise ProtocolError(f"{name}: {len(v)} entries, at most {MAX_SLOTS} allowed")
+    return [_check_str(f"{name}[{i}]", x, 64) for i, x in enumerate(v)]
+
+
+def _check_tensors(name: str, v: Any) -> dict:
+    """``{tensor name: {dtype, shape, data}}`` with data of exactly prod(shape) * itemsize bytes."""
+    if not isinstance(v, dict) or not v:
+        raise ProtocolError(f"{name}: expected a non-empty map of tensors")
+    if len(v) > 64:
+        raise ProtocolError(f"{name}: {len(v)} tensors, at most 64 allowed")
+    out, total = {}, 0
+    for k, t in v.items():
+        _check_str(f"{name} key", k, 64)
+        where = f"{name}.{k}"
+        if not isinstance(t, dict):
+            raise ProtocolError(f"{where}: expected a map with dtype, shape, data")
+        dtype = t.get("dtype")
+        if dtype not in TENSOR_DTYPES:
+            raise ProtocolError(f"{where}.dtype: {dtype!r} not one of {sorted(TENSOR_DTYPES)}")
+        shape = t.get("shape")
+        if not isinstance(shape, (list, tuple)) or len(shape) > 4:
+            raise ProtocolError(f"{where}.shape: expected a list of at most 4 sizes")
+        shape = [_check_int(f"{where}.shape[{i}]", s, 0, 1 << 24) for i, s in enumerate(shape)]
+        data = t.get("data")
+        if not isinstance(data, (bytes, bytearray)):
+            raise ProtocolError(f"{where}.data: expected bytes, got {type(data).__name__}")
+        n = TENSOR_DTYPES[dtype] * math.prod(shape)
+        if len(data) != n:
+            raise ProtocolError(f"{where}.data: {len(data)} bytes, shape {shape} of {dtype} needs {n}")
+        total += n
+        if total > MAX_HEAD_TENSOR_BYTES:
+            raise ProtocolError(f"{name}: more than {MAX_HEAD_TENSOR_BYTES} bytes of tensors")
+        out[k] = {"dtype": dtype, "shape": shape, "data": bytes(data)}
+    return out
+
+
+_CHECKERS = {
+    "robot": check_robot_id,
+    "id": check_id,
+    "str": _check_str,
+    "int": _check_int,
+    "float": _check_float,
+    "jpeg": _check_jpeg,
+    "boxes": _check_boxes,
+    "counters": _check_counters,
+    "names": _check_names,
+    "tensors": _check_tensors,
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Messages
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Message:
+    """Base of all messages. ``SPEC`` maps each field to its checker name."""
+
+    TYPE: ClassVar[str] = ""
+    SPEC: ClassVar[dict[str, str]] = {}
+
+    def to_wire(self) -> dict:
+        d = {"v": SCHEMA_VERSION, "type": self.TYPE}
+        d.update(dataclasses.asdict(self))
+        return d
+
+    def encode(self) -> bytes:
+        return encode(self)
+
+
+@dataclass(frozen=True)
+class Frame(Message):
+    """A camera frame on ``{p}/{robot}/frame`` (robot-local)."""
+
+    TYPE: ClassVar[str] = "frame"
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "stamp": "float", "jpeg": "jpeg",
+                                      "width": "int", "height": "int"}
+    robot: str
+    seq: int
+    stamp: float
+    jpeg: bytes
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class Scene(Message):
+    """A candidate scene on ``{p}/{robot}/scene/{seq}``: what the robot thinks a human should see."""
+
+    TYPE: ClassVar[str] = "scene"
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "stamp": "float", "score": "float",
+                                      "jpeg": "jpeg", "width": "int", "height": "int", "source": "str",
+                                      "memory_score": "float", "boxes": "boxes", "head_version": "int",
+                                      "frame_seq": "int"}
+    robot: str
+    seq: int                        # scene id: unique per robot, never reused (survives restarts)
+    stamp: float
+    score: float
+    jpeg: bytes
+    width: int
+    height: int
+    source: str = "memory"          # what made it interesting: memory | detector | memory+detector
+    memory_score: float = 0.0       # the visual memory's interestingness alone
+    boxes: list = field(default_factory=list)  # detector boxes [{box, label, score}] (detector issue)
+    head_version: int = 0           # detector head that produced the boxes
+    frame_seq: int = 0              # the camera frame it was taken from
+
+
+@dataclass(frozen=True)
+class SceneAck(Message):
+    """``{p}/{robot}/scene-ack``: the base stored scene ``seq`` durably; the robot may drop it."""
+
+    TYPE: ClassVar[str] = "scene_ack"
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int"}
+    robot: str
+    seq: int
+
+
+VERDICTS = ("uninteresting",)
+
+
+@dataclass(frozen=True)
+class Feedback(Message):
+    """``{p}/{robot}/feedback``: the operator's verdict on scene ``seq``. ``id`` makes it idempotent.
+
+    ``fseq`` numbers the robot's verdicts 1, 2, 3, ... in the order the operator gave them, within
+    the base's verdict log ``epoch``; the robot applies them in that order. ``acked`` is the highest
+    ``fseq`` the base has an ack for: the base never sends those again, so the robot must not wait
+    for them (a robot whose state was lost jumps to it).
+    """
+
+    TYPE: ClassVar[str] = "feedback"
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "verdict": "str", "id": "str",
+                                      "fseq": "int", "acked": "int", "epoch": "id"}
+    robot: str
+    seq: int
+    verdict: str
+    id: str
+    fseq: int
+    acked: int
+    epoch: str
+
+    def validate(self) -> None:
+        if self.verdict not in VERDICTS:
+            raise ProtocolError(f"verdict: {self.verdict!r} not one of {list(VERDICTS)}")
+        if not self.id:
+            raise ProtocolError("id: empty")
+        if self.fseq < 1:
+            raise ProtocolError("fseq: must be >= 1")
+        if self.acked >= self.fseq:
+            raise ProtocolError(f"acked: {self.acked} must be below fseq {self.fseq}")
+
+
+@dataclass(frozen=True)
+class FeedbackAck(Message):
+    """``{p}/{robot}/feedback-ack``: every verdict up to ``fseq`` of log ``epoch`` is applied (cumulative)."""
+
+    TYPE: ClassVar[str] = "feedback_ack"
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "fseq": "int", "epoch": "id"}
+    robot: str
+    fseq: int
+    epoch: str
+
+
+@dataclass(frozen=True)
+class Status(Message):
+    """``{p}/{robot}/status``: a service's periodic health: rates, queue sizes, counters."""
+
+    TYPE: ClassVar[str] = "status"
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "service": "id", "stamp": "float", "fps": "float",
+                                      "counters": "counters"}
+    robot: str
+    service: str
+    stamp: float
+    fps: float = 0.0
+    counters: dict = field(default_factory=dict)  # e.g. outbox_count, memory_size, bad_messages
+
+
+@dataclass(frozen=True)
+class Annotation(Message):
+    """``{p}/base/annotation``: the operator's boxes on an interesting scene, for the trainer.
+
+    ``id`` makes it idempotent; ``image`` references the stored scene image at the base (the
+    inbox serves it); boxes are ``{box: [x1, y1, x2, y2] in image pixels, label, score}``.
+    """
+
+    TYPE: ClassVar[str] = "annotation"
+    SPEC: ClassVar[dict[str, str]] = {"id": "str", "robot": "robot", "seq": "int", "image": "str",
+                                      "width": "int", "height": "int", "boxes": "boxes", "stamp": "float"}
+    id: str
+    robot: str
+    seq: int
+    image: str
+    width: int
+    height: int
+    boxes: list
+    stamp: float
+
+    def validate(self) -> None:
+        if not self.id:
+            raise ProtocolError("id: empty")
+        for i, b in enumerate(self.boxes):
+            x1, y1, x2, y2 = b["box"]
+            if x1 < 0 or y1 < 0 or x2 > self.width or y2 > self.height:
+                raise ProtocolError(f"boxes[{i}].box: {b['box']} is not inside the {self.width}x{self.height} image")
+
+
+@dataclass(frozen=True)
+class HeadUpdate(Message):
+    """``{p}/model/head``: the detector's last layer (cosine weights + box regression).
+
+    ``version`` is monotonic per trainer; ``model_id`` is the hash of the frozen model the head
+    belongs to (a robot with another model refuses it); ``slot_names`` are the class names in
+    slot order (slot 0 background, ``""`` = unused); ``checksum`` is the sha256 of the header and
+    tensor bytes (:func:`shared.detection.headsync.head_checksum`).
+    """
+
+    TYPE: ClassVar[str] = "head"
+    SPEC: ClassVar[dict[str, str]] = {"version": "int", "model_id": "id", "slot_names": "names", "scale": "float",
+                                      "tensors": "tensors", "checksum": "str", "stamp": "float", "iteration": "int"}
+    version: int
+    model_id: str
+    slot_names: list
+    scale: float
+    tensors: dict
+    checksum: str
+    stamp: float
+    iteration: int = 0
+
+    def validate(self) -> None:
+        if self.version < 1:
+            raise ProtocolError("version: must be >= 1")
+        if not self.slot_names or self.slot_names[0] != "__background__":
+            raise ProtocolError("slot_names: slot 0 must be '__background__'")
+
+
+@dataclass(frozen=True)
+class Detections(Message):
+    """``{p}/{robot}/detections``: the onboard detector's boxes on frame ``seq`` (frame pixels)."""
+
+    TYPE: ClassVar[str] = "detections"
+    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "stamp": "float", "boxes": "boxes",
+                                      "head_version": "int", "model_id": "str", "width": "int", "height": "int",
+                                      "latency_s": "float", "informed": "names"}
+    robot: str
+    seq: int
+    stamp: float
+    boxes: list
+    head_version: int = 0
+    model_id: str = ""
+    width: int = 0
+    height: int = 0
+    latency_s: float = 0.0          # frame stamp -> detections published
+    informed: list = field(default_factory=list)  # human-informed (not base) classes of the head
+
+
+@dataclass(frozen=True)
+class TrainerStatus(Message):
+    """``{p}/base/trainer/status``: the trainer's progress for the UI."""
+
+    TYPE: ClassVar[str] = "trainer_status"
+    SPEC: ClassVar[dict[str, str]] = {"stamp": "float", "state": "str", "iteration": "int", "loss": "float",
+                                      "head_version": "int", "model_id": "str", "classes": "counters",
+                                      "pool_images": "int", "it_per_s": "float", "annotations": "int",
+                                      "bad_messages": "int"}
+    stamp: float
+    state: str                      # idle | imprinting | training
+    iteration: int = 0
+    loss: float = 0.0
+    head_version: int = 0
+    model_id: str = ""
+    classes: dict = field(default_factory=dict)  # class name -> shots (boxes) in the pool
+    pool_images: int = 0
+    it_per_s: float = 0.0
+    annotations: int = 0
+    bad_messages: int = 0           # annotations rejected (undecodable, or their image unreadable)
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Frame, Scene, SceneAck, Feedback, FeedbackAck, Status,
+                                                                Annotation, HeadUpdate, Detections, TrainerStatus)}
+
+
+def encode(msg: Message) -> bytes:
+    """Validate then pack: we never put on the wire what we would refuse to read."""
+    payload = msgpack.packb(msg.to_wire(), use_bin_type=True)
+    decode(type(msg), payload)
+    return payload
+
+
+def decode(cls: type[Message], payload: bytes | bytearray | memoryview) -> Message:
+    """Unpack and validate ``payload`` as a ``cls`` message, or raise :class:`ProtocolError`."""
+    payload = bytes(payload)
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=MAX_PAYLOAD_BYTES,
+                               max_str_len=64 * 1024, max_array_len=4096, max_map_len=1024)
+    except Exception as e:  # msgpack raises several unrelated types for truncated/garbage input
+        raise ProtocolError(f"not a msgpack message: {type(e).__name__}: {e}") from None
+    if not isinstance(data, dict):
+        raise ProtocolError(f"expected a msgpack map, got {type(data).__name__}")
+    version = data.get("v")
+    if version != SCHEMA_VERSION:
+        raise ProtocolError(f"v: schema version {version!r} not supported (this side speaks {SCHEMA_VERSION})")
+    if data.get("type") != cls.TYPE:
+        raise ProtocolError(f"type: expected {cls.TYPE!r}, got {data.get('type')!r}")
+    kwargs = {}
+    defaults = {f.name for f in dataclasses.fields(cls)
+                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
+    for name, kind in cls.SPEC.items():
+        if name not in data:
+            if name in defaults:
+                continue
+            raise ProtocolError(f"{name}: required field missing")
+        kwargs[name] = _CHECKERS[kind](name, data[name])
+    msg = cls(**kwargs)
+    if hasattr(msg, "validate"):
+        msg.validate()
+    return msg

@@ -1,0 +1,336 @@
+"""``airint train-base``: train the base detector (TFA stage 1) on the base classes of a data set.
+
+Two stages, each on cached features (the CPU cannot afford whole forward passes per iteration):
+
+1. The ImageNet MobileNetV2 features are frozen, so each training image's feature cube (and that
+   of its mirror image) is computed once; every iteration trains the RPN, the box head and the
+   cosine last layer on the cached cubes (the 1x1 reduction is a fixed PCA, or learned).
+2. ``--init STAGE1.pt --tune-from 14``: the input of block 14 is cached instead, and the last
+   MobileNetV2 stage (blocks 14-18) trains with the heads, starting from stage 1's model. Those
+   blocks then go into the checkpoint. Base AP50 7.3 -> 12.0 (docs/detector.md).
+
+Boxes of classes that are not base classes are removed; their images stay, as background, or
+with ``--other-images drop`` are left out (docs/detector.md, "Base training without the new
+classes' photos").
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import math
+import os
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.detection.data import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
+                            predict_from_cache, transformed_input)
+from shared.detection.model import (DetectorConfig, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
+                             run_blocks, save_checkpoint, set_pca_reduction, stored_key)
+from shared.paths import aquarium_dir
+
+log = logging.getLogger("airint.train_base")
+
+
+def training_photos(dataset: str, splits: list[str], base: list[str], other_images: str = "background"):
+    """The base-training photos with the base classes' boxes only, and the data set's class names.
+
+    ``other_images="background"`` keeps a photo showing another class, with those boxes removed,
+    so the RPN and the box head learn such objects as background; ``"drop"`` leaves it out,
+    so the classes an operator may teach later are not trained into the background
+    (docs/detector.md, "Base training without the new classes' photos").
+    """
+    if other_images not in ("background", "drop"):
+        raise ValueError(f"other_images must be 'background' or 'drop', not {other_images!r}")
+    photos, names = load_split(dataset, splits, keep=base)
+    if other_images == "drop":
+        everything, _ = load_split(dataset, splits)
+        shows_other = {im.path for im in everything if set(im.labels) - set(base)}
+        photos = [im for im in photos if im.path not in shows_other]
+        log.info("--other-images drop: %d training photos show a class outside %s and are left out",
+                 len(shows_other), base)
+    return photos, names
+
+
+def build_feature_cache(model, images, flip: bool = True, log_file=None, upto: int | None = None):
+    """Per (image, flip): the frozen ImageNet cube (fp16) and its boxes in transformed pixels.
+
+    ``upto``: cache the input of block ``upto`` instead (the blocks from it on are tuned), and the
+    skip tap's output if the tap lies before it.
+    """
+    entries = []
+    bar = ProgressBar(len(images) * (2 if flip else 1), "feature cache", log=log_file)
+    for im in images:
+        bgr = read_bgr(im.path)
+        for fl in ((False, True) if flip else (False,)):
+            x, boxes, _ = transformed_input(model, bgr, im.boxes, flip=fl)
+            with torch.inference_mode():
+                if upto:
+                    cube, mid = run_blocks(model.backbone.features, x, 0, upto)
+                    cube = (cube[0].to(torch.float16), None if mid is None else mid[0].to(torch.float16))
+                else:
+                    cube = model.backbone.features(x)[0].to(torch.float16)
+            entries.append((cube, boxes.clone(), list(im.labels)))
+            bar.update()
+    bar.close()
+    return entries
+
+
+def tuned_features(model, batch: list) -> torch.Tensor:
+    """The feature map of cached block inputs through the blocks being tuned (with the skip join)."""
+    f = model.backbone.features
+    x = torch.stack([c[0] for c in batch]).float()
+    mid = torch.stack([c[1] for c in batch]).float() if batch[0][1] is not None else None
+    x, mid = run_blocks(f, x, model.tuned_from, len(f), mid)
+    return torch.cat([mid, x], 1) if getattr(f, "tap", None) is not None else x
+
+
+def round_to_stored_precision(model, dtype=torch.float16) -> None:
+    with torch.no_grad():
+        for k, v in model.state_dict().items():
+            if v.is_floating_point() and stored_key(model, k):
+                v.copy_(v.to(dtype).to(v.dtype))
+
+
+def train(args) -> dict:
+    torch.set_num_threads(max(1, args.threads))
+    torch.manual_seed(args.seed)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    base = [c.strip() for c in args.base.split(",") if c.strip()]
+    dataset = args.dataset or str(aquarium_dir())
+    log_file = open(args.log_file, "a") if args.log_file else None
+    train_imgs, all_names = training_photos(dataset, args.train_splits.split(","), base, args.other_images)
+    if args.max_images:
+        train_imgs = train_imgs[: args.max_images]
+    if not train_imgs:
+        raise SystemExit(f"no training photos in {dataset} ({args.train_splits}) with --other-images {args.other_images}")
+    if args.tune_from and not args.init:
+        raise SystemExit("--tune-from is a second stage: give the first stage's checkpoint with --init")
+    if args.init:
+        # Second stage: start from a trained base model; its 1x1 reduction stays as it is.
+        model = load_checkpoint(args.init)
+        cfg = model.config
+        if last_layer(model).class_names != base:
+            raise SystemExit(f"--init {args.init} has the base classes {last_layer(model).class_names}, not {base}")
+    else:
+        cfg = DetectorConfig(input_size=args.input_size)
+        model = build_detector(base, args.novel_capacity, cfg, "local")
+    features = model.backbone.features
+    n_blocks = len(features)
+    if args.tune_from and not 1 <= args.tune_from < n_blocks:
+        raise SystemExit(f"--tune-from must be in 1..{n_blocks - 1}")
+    model.tuned_from = args.tune_from or getattr(model, "tuned_from", 0)
+    # What this stage trains; everything else is frozen. Both stages train the RPN and the RoI
+    # heads; the first also learns (or PCA-sets, below) the 1x1 reduction, the second keeps it and
+    # tunes the MobileNetV2 blocks from --tune-from on.
+    trains = [model.rpn, model.roi_heads] + [features[i] for i in range(args.tune_from or n_blocks, n_blocks)]
+    if not args.init:
+        trains.append(model.backbone.reduce)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for part in trains:
+        for p in part.parameters():
+            p.requires_grad_(True)
+    features.eval()  # BatchNorm keeps the ImageNet statistics (batches of a few images)
+    t0 = time.monotonic()
+    cache = build_feature_cache(model, train_imgs, log_file=log_file, upto=args.tune_from or None)
+    t_cache = time.monotonic() - t0
+    pca_kept = None
+    if args.reduce == "pca" and not args.init:  # a second stage keeps the first stage's reduction
+        pca_kept = set_pca_reduction(model.backbone.reduce, [c[0] for c in cache])
+        for p in model.backbone.reduce.parameters():
+            p.requires_grad_(False)
+        log.info("1x1 reduction = whitened PCA of the ImageNet features (%.0f %% of their variance)", 100 * pca_kept)
+    slot = {n: i for i, n in enumerate(last_layer(model).slot_names) if n}
+
+    params = [p for p in model.parameters() if p.requires_grad]
+    # AdamW: the heads start from scratch on frozen features, and on this short CPU schedule SGD
+    # (lr 0.01, momentum 0.9) left the RPN near its anchors (proposal recall@0.5 on training
+    # photos 11 % vs 59 % with AdamW after the same 600 iterations; docs/detector.md).
+    if args.optimizer == "sgd":
+        opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=1e-4)
+    else:
+        opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
+    warm = min(200, args.iters // 10)
+    steps = (int(args.iters * 0.7), int(args.iters * 0.9))
+
+    def lr_at(it):
+        if args.schedule == "cosine":  # the second stage: a short warm-up, then a cosine decay
+            w = min(50, max(1, args.iters // 10))
+            return args.lr * ((it + 1) / w if it < w else 0.5 * (1 + math.cos(math.pi * it / args.iters)))
+        f = 0.1 ** sum(it >= s for s in steps)
+        if it < warm:
+            f *= 0.001 + (1 - 0.001) * it / warm
+        return args.lr * f
+
+    model.train()
+    features.eval()
+    S = cfg.input_size
+    bar = ProgressBar(args.iters, "train-base", log=log_file)
+    order: list[int] = []
+    t1 = time.monotonic()
+    ema = None
+    for it in range(args.iters):
+        for g in opt.param_groups:
+            g["lr"] = lr_at(it)
+        if len(order) < args.batch:
+            order += random.sample(range(len(cache)), len(cache))
+        idx, order = order[: args.batch], order[args.batch:]
+        if args.tune_from:
+            cubes = tuned_features(model, [cache[i][0] for i in idx])
+        else:
+            cubes = torch.stack([cache[i][0] for i in idx]).float()
+        targets = [{"boxes": cache[i][1], "labels": torch.tensor([slot[l] for l in cache[i][2]], dtype=torch.int64)}
+                   for i in idx]
+        fm = {"0": model.backbone.reduce(cubes)}
+        il = dummy_image_list(len(idx), S)
+        proposals, rpn_losses = model.rpn(il, fm, targets)
+        # A learned reduction: the box head reads a detached map unless --joint, since RoIAlign's
+        # backward is single-threaded on the CPU (56 % of an iteration). With --reduce pca nothing
+        # below RoIAlign trains, so there is no such backward either way.
+        # With tuned blocks the box head's loss trains them too (that backward is the price).
+        box_fm = fm if args.joint or args.tune_from else {"0": fm["0"].detach()}
+        _, det_losses = model.roi_heads(box_fm, proposals, il.image_sizes, targets)
+        losses = {**rpn_losses, **det_losses}
+        loss = sum(losses.values())
+        if not math.isfinite(loss.item()):
+            raise RuntimeError(f"loss is {float(loss)} at iteration {it}: lower --lr")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        bar.update(postfix=f"loss {ema:.3f} lr {lr_at(it):.4f}")
+    bar.close()
+    t_train = time.monotonic() - t1
+    model.eval()
+    round_to_stored_precision(model)  # evaluate and hash exactly what the checkpoint holds
+
+    result = {"base_classes": base, "dataset": str(dataset), "train_images": len(train_imgs),
+              "train_boxes": int(sum(len(i.labels) for i in train_imgs)), "iters": args.iters, "batch": args.batch,
+              "lr": args.lr, "optimizer": args.optimizer,
+              "joint": bool(args.joint), "reduce": args.reduce,
+              "pca_variance_kept": None if pca_kept is None else round(pca_kept, 3), "input_size": S, "seed": args.seed, "threads": args.threads,
+              "cache_seconds": round(t_cache, 1), "train_seconds": round(t_train, 1), "final_loss": ema,
+              "schedule": args.schedule, "tune_from": args.tune_from,
+              "other_images": args.other_images, "other_classes": sorted(set(all_names) - set(base))}
+    if args.init:
+        # the first stage's record, so the card and the checkpoint describe the whole recipe
+        result["stage1"] = {k: v for k, v in getattr(model, "meta", {}).items() if k != "stage1"}
+        result["stage1"]["sha256"] = hashlib.sha256(Path(args.init).read_bytes()).hexdigest()
+        result["reduce"] = result["stage1"].get("reduce", args.reduce)
+        result["pca_variance_kept"] = result["stage1"].get("pca_variance_kept")
+        if result["stage1"].get("other_images", "background") != args.other_images:
+            log.warning("the first stage ran with --other-images %s, this one with %s",
+                        result["stage1"].get("other_images", "background"), args.other_images)
+    if not args.no_eval:
+        eval_imgs, _ = load_split(dataset, args.eval_splits.split(","), keep=base)
+        if args.max_images:
+            eval_imgs = eval_imgs[: args.max_images]
+        ec = build_eval_cache(model, eval_imgs)
+        ap = coco_ap(eval_imgs, predict_from_cache(model, ec), last_layer(model).slot_names, base)
+        result["eval_splits"] = args.eval_splits
+        result["eval_images"] = len(eval_imgs)
+        result["base_ap"] = ap
+    result["model_id"] = model_id(model)
+    out = save_checkpoint(model, args.out, meta=result)
+    result["sha256"] = hashlib.sha256(out.read_bytes()).hexdigest()
+    result["bytes"] = out.stat().st_size
+    card = Path(args.card) if args.card else out.parent / "MODEL_CARD.md"
+    write_model_card(card, out, result, args)
+    if log_file:
+        print(json.dumps(result), file=log_file, flush=True)
+    return result
+
+
+def stage_command(r: dict) -> str:
+    drop = " --other-images drop" if r.get("other_images") == "drop" else ""
+    if r.get("tune_from"):
+        return (f"airint train-base --init STAGE1.pt --tune-from {r['tune_from']} --schedule {r['schedule']} "
+                f"--iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']}{drop} "
+                f"--threads {r['threads']}")
+    return (f"airint train-base --iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']} "
+            f"--reduce {r['reduce']}{' --joint' if r.get('joint') else ''}{drop} --threads {r['threads']}")
+
+
+def frozen_stage_text(r: dict) -> str:
+    opt_text = "AdamW (adamw)" if r["optimizer"] == "adamw" else "SGD (sgd) momentum 0.9"
+    if r["reduce"] == "pca":
+        grad_text = (f"the 1x1 reduction is a fixed whitened PCA of the ImageNet features of the training photos "
+                     f"({100 * r['pca_variance_kept']:.0f} % of their variance; 128 components and their negatives)")
+    elif r.get("joint"):
+        grad_text = "the box head's loss also trains the 1x1 reduction"
+    else:
+        grad_text = "the 1x1 reduction learns from the RPN's loss only (the box head reads it detached)"
+    return (f"{r['iters']} iterations, batch {r['batch']} images, {opt_text}, weight decay 1e-4,\n"
+            f"  lr {r['lr']} (linear warm-up, x0.1 at 70 % and 90 %), horizontal-flip augmentation; {grad_text}; ImageNet\n"
+            f"  features frozen and cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s).\n"
+            f"  Seed {r['seed']}.")
+
+
+def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
+    ap = r.get("base_ap", {})
+    s1 = r.get("stage1")
+    if s1:
+        ap1 = s1.get("base_ap", {})
+        schedule_text = (
+            f"two stages.\n  1. Frozen ImageNet features (`{stage_command(s1)}`, sha256 of its output\n"
+            f"     `{s1['sha256'][:16]}...`, base AP {ap1.get('AP', float('nan')):.1f} / AP50 {ap1.get('AP50', float('nan')):.1f}): "
+            + frozen_stage_text(s1).replace("\n  ", "\n     ") + "\n"
+            f"  2. From that model, MobileNetV2 blocks {r['tune_from']}-18{' (the last stage)' if r['tune_from'] == 14 else ''} also train, with the RPN, the box head\n"
+            f"     and the last layer (the 1x1 reduction stays): {r['iters']} iterations, batch {r['batch']}, {'AdamW' if r['optimizer'] == 'adamw' else 'SGD'} lr {r['lr']}\n"
+            f"     ({r['schedule']} schedule), weight decay 1e-4, BatchNorm statistics kept; the inputs of block\n"
+            f"     {r['tune_from']} cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s). "
+            f"The tuned blocks are in\n     this file ({'fp16'}); the earlier ones are the ImageNet weights.")
+        reproduce = (f"`{stage_command(s1)} --out STAGE1.pt`, then\n`{stage_command(r)}`")
+        if r.get("other_images", "background") == "background":  # the Makefile's recipe
+            reproduce = f"`make base-model` (= {reproduce})"
+        frozen_text = (f"(blocks 0-{r['tune_from'] - 1} frozen, not in this file: fetched at setup by `make setup`; "
+                       f"blocks {r['tune_from']}-18 tuned)")
+    else:
+        schedule_text = frozen_stage_text(r)
+        reproduce = f"`{stage_command(r)}`"
+        frozen_text = "(frozen, not in this file: fetched at setup by `make setup`)"
+    cfg = DetectorConfig()
+    skip_text = (f" with block {cfg.skip_block - 1}'s output (96 ch) joined to the last map (1280 ch)"
+                 if cfg.skip_block else "")
+    others = ", ".join(r.get("other_classes") or []) or "none"
+    if r.get("other_images") == "drop":
+        other_text = f"Photos showing any other class ({others}) were left out (`--other-images drop`)."
+    else:
+        other_text = f"Boxes of every other class ({others}) were removed; their images stay as background."
+    rows = "\n".join(f"| {c} | {v['AP']:.1f} | {v['AP50']:.1f} |" for c, v in ap.get("per_class", {}).items())
+    text = f"""# Base detector: `{ckpt.name}`
+
+Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
+{frozen_text}{skip_text}, a 1x1 conv to 256, an RPN
+(anchors {list(DetectorConfig().anchor_sizes)} x ratios {list(DetectorConfig().aspect_ratios)} on the stride-{DetectorConfig().backbone_stride} map; the last MobileNetV2 stage dilated),
+a two-layer box head (512-d) and TFA's cosine last layer (scale 20) with slots for background,
+the base classes and {args.novel_capacity} novel slots. Input {r['input_size']}x{r['input_size']} (square resize).
+Stored in fp16; loaded as fp32 by `shared.detection.model.load_checkpoint`.
+
+- **Data**: `{Path(r['dataset']).name}` (Roboflow Aquarium Combined, CC BY 4.0, downscaled to 512 px),
+  split `{args.train_splits}`: {r['train_images']} images, {r['train_boxes']} boxes of the base classes.
+  {other_text}
+- **Base classes** (slot order): {', '.join(r['base_classes'])}
+- **Schedule**: {schedule_text}
+- **Base AP** (pycocotools, COCO AP 0.5:0.95 / AP50, on `{r.get('eval_splits', '-')}`, {r.get('eval_images', 0)} images):
+  mean **{ap.get('AP', float('nan')):.1f} / {ap.get('AP50', float('nan')):.1f}**
+
+| class | AP | AP50 |
+|---|---|---|
+{rows}
+
+- **Model id** (hash of everything frozen): `{r['model_id']}`
+- **File**: {r['bytes']} bytes, sha256 `{r['sha256']}`
+
+Reproduce: {reproduce}.
+"""
+    card.parent.mkdir(parents=True, exist_ok=True)
+    card.write_text(text)
