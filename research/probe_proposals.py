@@ -1,48 +1,50 @@
-"""How many of the novel classes' objects does the RPN propose, and what do more proposals cost?
+"""Research probe: the share of novel-class objects the RPN proposes, and what more proposals cost.
 
-A research probe, not part of the product (docs/detector.md, "More proposals"). For each number
-of RPN proposals per frame (``detector.proposals`` on the robot) it reports the share of the
-novel classes' instances in the valid+test photos that some proposal covers at IoU >= 0.5 (the
-base RPN never learnt their objectness, and no last layer can box an object with no proposal on
-it), and the base checkpoint's whole inference time per photo on one thread.
+Not part of the product (docs/detector.md, "More proposals"). For each number of RPN proposals
+per frame (``detector.proposals`` on the robot) it reports the share of the novel classes'
+instances in the valid+test photos that some proposal covers at IoU >= 0.5 (the base RPN never
+learnt their objectness, and no last layer can box an object with no proposal on it), and the
+base checkpoint's whole inference time per photo on one thread.
 
-    .venv/bin/python research/probe_proposals.py --proposals 150 300 600 1000
+    .venv/bin/python -m research.probe_proposals --proposals 150 300 600 1000
+
+``--max-images N`` (the first N photos showing a novel class) and ``--timing-images`` make a
+quick run.
 """
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
-from pathlib import Path
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
+import torch
+from torchvision.models.detection.image_list import ImageList
+from torchvision.ops import box_iou
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from torchvision.models.detection.image_list import ImageList  # noqa: E402
-from torchvision.ops import box_iou  # noqa: E402
-
-from shared.detection.boxes import ON_INSTANCE_IOU  # noqa: E402
-from shared.detection.data import load_split, read_bgr, transformed_input  # noqa: E402
-from shared.detection.model import imagenet_rgb_tensor, load_checkpoint, set_test_proposals  # noqa: E402
-from shared.paths import REPO_ROOT, aquarium_dir  # noqa: E402
+from shared.detection.boxes import ON_INSTANCE_IOU
+from shared.detection.data import load_split, read_bgr, transformed_input
+from shared.detection.model import imagenet_rgb_tensor, load_checkpoint, set_test_proposals
+from shared.paths import aquarium_dir, base_checkpoint
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--checkpoint", default=str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"))
+    ap = argparse.ArgumentParser(prog="python -m research.probe_proposals", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", default=str(base_checkpoint()))
     ap.add_argument("--dataset", default="", help="YOLO data set (default ../shared/data/aquarium)")
     ap.add_argument("--novel", default="puffin,starfish,stingray")
     ap.add_argument("--proposals", type=int, nargs="+", default=[150, 300, 600, 1000])
+    ap.add_argument("--max-images", type=int, default=0, help="the first N photos showing a novel class (0 = all)")
     ap.add_argument("--timing-images", type=int, default=30, help="photos timed per setting (twice; the second pass counts)")
     args = ap.parse_args(argv)
+    if args.timing_images < 1 or args.max_images < 0 or not args.proposals or min(args.proposals) < 1:
+        ap.error("--timing-images and --proposals must be >= 1, --max-images >= 0")
     torch.set_num_threads(1)
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
     model = load_checkpoint(args.checkpoint).eval()
     photos, _ = load_split(args.dataset or str(aquarium_dir()), ["valid", "test"], keep=novel)
     photos = [im for im in photos if len(im.boxes)]
+    if args.max_images:
+        photos = photos[: args.max_images]
     covered = {n: {c: [0, 0] for c in novel} for n in args.proposals}
     with torch.inference_mode():
         for im in photos:
@@ -69,7 +71,7 @@ def main(argv=None) -> int:
     print("| proposals | " + " | ".join(f"{c} instances covered" for c in novel) + " | ms/photo | vs the first row |")
     print("|---:|" + "---:|" * (len(novel) + 2))
     for n in args.proposals:
-        cells = [f"{a / b:.0%} of {b}" for a, b in (covered[n][c] for c in novel)]
+        cells = [f"{a / b:.0%} of {b}" if b else "- of 0" for a, b in (covered[n][c] for c in novel)]
         print(f"| {n} | " + " | ".join(cells) + f" | {ms[n]:.0f} | {ms[n] / ms[args.proposals[0]]:.2f}x |")
     return 0
 

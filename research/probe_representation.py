@@ -1,6 +1,6 @@
-"""Which frozen RoI representation tells the novel classes apart from 1-3 boxes?
+"""Research probe: which frozen RoI representation tells the novel classes apart from 1-3 boxes.
 
-A research probe, not part of the product (docs/detector.md, "Is it the box head?"). For each
+Not part of the product (docs/detector.md, "Where a new class is lost"). For each
 representation of the base checkpoint's RPN proposals it imprints the novel classes from the
 K-shot boxes (centred, as the trainer does) against one background prototype, scores every
 eval proposal by the softmax of the scaled cosines, and reports
@@ -15,31 +15,29 @@ reduction, RoI-averaged), ``tuned`` (the backbone's 1376 channels with base trai
 last stage, RoI-averaged), ``imagenet`` (the same channels from untouched ImageNet weights) and
 ``box_head+tuned`` (both, each L2-normalised).
 
-    .venv/bin/python research/probe_representation.py --seeds 3 --shots 1 3 --json out.json
+    .venv/bin/python -m research.probe_representation --seeds 3 --shots 1 3 --json out.json
+
+``--max-eval-images N`` (the first N valid+test photos), ``--seeds 1 --shots 1`` make a quick run.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torchvision.models.detection.image_list import ImageList
+from torchvision.ops import batched_nms, box_iou, roi_align
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-from torchvision.models.detection.image_list import ImageList  # noqa: E402
-from torchvision.ops import batched_nms, box_iou, roi_align  # noqa: E402
-
-from shared.detection.boxes import ON_INSTANCE_IOU  # noqa: E402
-from shared.detection.data import coco_ap, load_split, read_bgr, transformed_input  # noqa: E402
-from shared.detection.model import build_detector, load_checkpoint  # noqa: E402
-from shared.detection.fewshot import k_shot_images  # noqa: E402
-from shared.paths import REPO_ROOT, aquarium_dir  # noqa: E402
+from shared.detection.boxes import ON_INSTANCE_IOU
+from shared.detection.data import coco_ap, load_split, read_bgr, transformed_input
+from shared.detection.fewshot import k_shot_images
+from shared.detection.model import build_detector, load_checkpoint
+from shared.paths import aquarium_dir, base_checkpoint
 
 KINDS = ("box_head", "pca", "tuned", "imagenet", "box_head+tuned")
 SCALE = 20.0       # the detector's cosine scale
@@ -109,15 +107,17 @@ def score(ev_reps, kind, W, novel, eval_imgs, size):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--checkpoint", default=str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"))
+    ap = argparse.ArgumentParser(prog="python -m research.probe_representation", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", default=str(base_checkpoint()))
     ap.add_argument("--dataset", default="", help="YOLO data set (default ../shared/data/aquarium)")
     ap.add_argument("--novel", default="puffin,starfish,stingray")
     ap.add_argument("--shots", type=int, nargs="+", default=[1, 3])
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--max-eval-images", type=int, default=0)
-    ap.add_argument("--json", default="")
+    ap.add_argument("--seeds", type=int, default=3, help="K-shot draws per shot count (seeds 0..N-1)")
+    ap.add_argument("--max-eval-images", type=int, default=0, help="the first N valid+test photos (0 = all)")
+    ap.add_argument("--json", default="", help="also write every run's numbers here")
     args = ap.parse_args(argv)
+    if args.seeds < 1 or not args.shots or min(args.shots) < 1 or args.max_eval_images < 0:
+        ap.error("--seeds and --shots must be >= 1, --max-eval-images >= 0")
     torch.set_num_threads(1)
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
     dataset = args.dataset or str(aquarium_dir())
@@ -157,10 +157,12 @@ def main(argv=None) -> int:
             cells = []
             for c in novel:
                 h = [r["images"][c]["hit"] * 100 for r in rs]
-                cells.append(f"{np.mean(h):.0f} % ({rs[0]['images'][c]['ceiling'] * 100:.0f} %)")
+                cells.append(f"{np.mean(h):.0f} % ({rs[0]['images'][c]['ceiling'] * 100:.0f} %)"
+                             if rs[0]["images"][c]["photos"] else "no photos")
             print(f"| {k} | {kd} | {np.mean(a):.2f} ± {np.std(a):.2f} | " + " | ".join(cells) + " |")
     if args.json:
-        Path(args.json).write_text(json.dumps({"command": " ".join(sys.argv), "checkpoint": args.checkpoint,
+        Path(args.json).write_text(json.dumps({"command": " ".join(["python -m research.probe_representation"] + [
+            str(a) for a in (sys.argv[1:] if argv is None else argv)]), "checkpoint": args.checkpoint,
                                                "eval_images": len(eval_imgs), "runs": runs}, indent=1))
     return 0
 
