@@ -18,8 +18,10 @@ import pytest
 from cli import args as cli_args
 from shared.data import export as replay_cli
 from shared.paths import aquarium_dir
-from shared.data.replay import (Dataset, DatasetImage, MissionReplay, ReplayFrame, image_size, load_dataset,
-                           parse_yolo_names, synthetic_dataset)
+from shared.data.datasets import Dataset, DatasetImage, FormatError, load_dataset, parse_data_yaml
+from shared.data.images import image_size
+from shared.data.replay import MissionReplay, ReplayFrame
+from shared.data.synthetic import synthetic_dataset
 
 N_BORING, N_INTERESTING = 24, 6
 
@@ -224,10 +226,10 @@ def test_yolo_bad_lines_unreadable_images_and_errors(tmp_path):
     assert [p.path.name for p in d.images] == ["a.jpg", "b.jpg"] and d.skipped == 1
     assert [b[0] for b in d.images[0].boxes] == [0, 1] and d.images[1].boxes == []
     assert d.dropped_boxes == 1  # the zero-size box: counted, not an error
-    assert sum("a.txt:2" in w for w in d.warnings) == 1 and sum("a.txt:3" in w for w in d.warnings) == 1
-    assert sum("a.txt:4" in w and ">= 2 classes" in w for w in d.warnings) == 1
+    assert sum("a.txt line 2" in w for w in d.warnings) == 1 and sum("a.txt line 3" in w for w in d.warnings) == 1
+    assert sum("a.txt line 4" in w and "class 7 is not in the 2 class names" in w for w in d.warnings) == 1
     assert any("c.jpg" in w for w in d.warnings)
-    with pytest.raises(ValueError, match=r"a\.txt:2"):
+    with pytest.raises(ValueError, match=r"a\.txt line 2"):
         load_dataset(root, strict=True)
     with pytest.raises(FileNotFoundError, match="nowhere"):
         load_dataset(tmp_path / "nowhere")
@@ -247,10 +249,45 @@ def test_yolo_bad_lines_unreadable_images_and_errors(tmp_path):
     ("names:\n- fish\n- shark # big\n\ntrain: x", ["fish", "shark"]),
     ("names:\n  1: shark\n  0: fish\nval: y", ["fish", "shark"]),
     ("names: {0: fish, 1: 'shark'}", ["fish", "shark"]),
+    ("names: ['sea: lion', \"a # b\", 'no']  # quoted: kept as written", ["sea: lion", "a # b", "no"]),
+    ("names:\n  '1': shark\n  '0': fish", ["fish", "shark"]),
     ("train: a\nval: b\n", None),
+    ("", None),
 ])
 def test_yaml_names_forms(text, names):
-    assert parse_yolo_names(text)[0] == names
+    assert parse_data_yaml(text)[0] == names
+
+
+@pytest.mark.parametrize("text, where, words", [
+    ("names: [fish, shark\nnc: 2", "data.yaml", "not valid YAML at line 2"),
+    ("- fish\n- shark", "data.yaml", "expected keys such as 'names:'"),
+    ("names: fish", "data.yaml names", "expected a list or a mapping"),
+    ("names: [fish, no, shark]", "data.yaml names[1]", "expected a class name, got bool False"),
+    ("names: [fish, 3]", "data.yaml names[1]", "got int 3"),
+    ("names: {0: fish, 2: shark}", "data.yaml names", "class indices 0..1"),
+    ("names: []", "data.yaml names", "no class names"),
+    ("nc: two\nnames: [fish]", "data.yaml nc", "expected a number of classes, got 'two'"),
+    ("nc: 3\nnames: [fish, shark]", "data.yaml nc", "3 but names lists 2 classes"),
+])
+def test_yaml_errors_name_the_place(text, where, words):
+    with pytest.raises(FormatError) as e:
+        parse_data_yaml(text)
+    assert e.value.where == where and words in e.value.message
+
+
+def test_a_bad_data_yaml_stops_loading_and_nc_disagreeing_is_named(yolo_dir, tmp_path):
+    root = tmp_path / "copy"
+    (root / "train" / "images").mkdir(parents=True)
+    for im in sorted((yolo_dir / "train" / "images").iterdir())[:2]:
+        (root / "train" / "images" / im.name).write_bytes(im.read_bytes())
+    (root / "data.yaml").write_text("names: [fish, 'shark'\n")
+    with pytest.raises(ValueError, match=r"copy/data\.yaml: not valid YAML"):
+        load_dataset(root)
+    (root / "data.yaml").write_text("nc: 3\nnames: [fish, shark]\n")
+    with pytest.raises(ValueError, match=r"data\.yaml nc: 3 but names lists 2 classes"):
+        load_dataset(root, strict=True)
+    with pytest.warns(UserWarning, match="3 but names lists 2 classes; using the names"):
+        assert load_dataset(root).class_names == ["fish", "shark"]
 
 
 def test_coco_round_trip(ds, tmp_path):

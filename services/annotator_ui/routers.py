@@ -19,9 +19,10 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from starlette.requests import HTTPConnection
 
+from shared.data.datasets import FormatError
 from shared.wire.protocol import MAX_JPEG_BYTES
 from services.annotator_ui import formats
-from services.annotator_ui.formats import FormatError, ParsedImage
+from services.annotator_ui.formats import ParsedImage
 from services.annotator_ui.models import (ID_PATTERN, AnnotationOut, ClassOut, ImportResult, SceneDetail,
                                           SceneOut, ScenePage, Skipped, StatusPanel, VerdictIn, VerdictOut,
                                           boxes_outside_image, build_status)
@@ -179,7 +180,8 @@ def export_coco(store: StoreDep) -> dict:
 IMPORT_DOC = """Add annotations made elsewhere, with their images. **multipart/form-data**:
 
 * `annotations` (file, required): either **one COCO JSON** file, or **YOLO label files**
-  (`<image stem>.txt`, lines `class cx cy w h` normalised to 0..1), as many as there are images.
+  (`<image stem>.txt`, lines `class cx cy w h` normalised to 0..1, or a segmentation polygon
+  `class x1 y1 x2 y2 x3 y3 ...`, which becomes its bounding box), as many as there are images.
 * `images` (files): the images (JPEG, PNG, BMP, WebP; at most 8 MB each). A COCO image is matched
   by the file name of its `file_name`; a YOLO label file by its stem. A COCO image that is not
   uploaded may name a scene already stored here by its image path (`images/robot1/0000000042.jpg`,

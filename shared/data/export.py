@@ -11,7 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from shared.data.replay import MissionReplay, load_dataset
+from shared.data.datasets import load_dataset
+from shared.data.replay import MissionReplay
 
 PROG = "airint replay export"
 _SYNTHETIC_WORDS = ("synthetic", "none")

@@ -12,20 +12,17 @@ are exact.
 Everything is deterministic by ``seed`` (same seed + same data -> byte-identical frames, boxes
 and ground truth) and pure: no network, no writes except the explicit ``write_*`` methods.
 Without a data set the same API serves a clearly labelled procedural stream
-("SYNTHETIC STREAM - no data set found") so the demo still runs.
+("SYNTHETIC STREAM - no data set found", :mod:`shared.data.synthetic`) so the demo still runs.
 
-Data set formats: YOLO (``data.yaml`` + ``train/ valid/ test/`` with ``images/`` and
-``labels/``) and COCO (a JSON file + an image folder).  ``data.yaml`` is parsed by a small
-built-in parser (no PyYAML dependency).  Image sizes are read from file headers, so a replay's
-plan (frame count, boxes, ground truth) is built without decoding any image.
+The data set (YOLO or COCO) is read by :func:`shared.data.datasets.load_dataset`, with image
+sizes from file headers, so a replay's plan (frame count, boxes, ground truth) is built without
+decoding any image; pixels are decoded by :func:`shared.data.images.read_image` on demand.
 """
 from __future__ import annotations
 
 import bisect
 import json
 import math
-import re
-import struct
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,619 +31,19 @@ from typing import Iterator, Sequence
 import cv2
 import numpy as np
 
-__all__ = [
-    "Box",
-    "Dataset",
-    "DatasetImage",
-    "MissionReplay",
-    "ReplayFrame",
-    "Segment",
-    "SYNTHETIC_LABEL",
-    "image_size",
-    "load_dataset",
-    "parse_yolo_names",
-    "synthetic_dataset",
-]
+from shared.data.datasets import Dataset, DatasetImage, load_dataset
+from shared.data.images import read_image
+from shared.data.synthetic import SYNTHETIC_LABEL, SYNTHETIC_OVERLAY, render_scene, seed_word, synthetic_dataset
 
-#: (class index, x1, y1, x2, y2) in source-image pixels (continuous coords: pixel i spans [i, i+1]).
-Box = tuple[int, float, float, float, float]
+__all__ = ["MissionReplay", "ReplayFrame", "Segment", "replay_from_config"]
 
-SYNTHETIC_LABEL = "SYNTHETIC STREAM \u2014 no data set found"
-#: Hershey fonts are ASCII only, so the text drawn on frames uses a plain hyphen.
-_SYNTHETIC_OVERLAY = "SYNTHETIC STREAM - no data set found"
-_IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
-_SPLIT_ORDER = ("train", "valid", "val", "test")
-_DECODE_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 _DEFAULT_BORING = ("fish",)
 _NOISE_PAD = 64
 
 
 # ----------------------------------------------------------------------------------------------
-# Data set model
+# Frame overlay
 # ----------------------------------------------------------------------------------------------
-@dataclass
-class DatasetImage:
-    """One source photo: its path, stored pixel size and boxes ``(cls, x1, y1, x2, y2)`` in pixels."""
-
-    path: Path
-    width: int
-    height: int
-    boxes: list[Box] = field(default_factory=list)
-    split: str = ""
-
-
-@dataclass
-class Dataset:
-    """A detection data set reduced to what the replay needs.
-
-    ``warnings`` lists every problem that was worked around (malformed label lines, unreadable
-    images, ...); ``skipped`` counts images left out because they could not be read.
-    """
-
-    class_names: list[str]
-    images: list[DatasetImage]
-    root: Path | None = None
-    format: str = ""  # "yolo" | "coco" | "synthetic"
-    warnings: list[str] = field(default_factory=list)
-    skipped: int = 0
-    dropped_boxes: int = 0  # zero-size boxes in the labels (harmless; counted, not warned)
-    scenes: list[dict] | None = None  # synthetic only: one render spec per image
-
-    def __len__(self) -> int:
-        return len(self.images)
-
-    def summary(self) -> str:
-        n_boxes = sum(len(im.boxes) for im in self.images)
-        return (f"{self.format or 'data set'} {self.root}: {len(self.images)} images, {n_boxes} boxes, "
-                f"{len(self.class_names)} classes, {self.skipped} images skipped, {self.dropped_boxes} empty boxes "
-                f"dropped, {len(self.warnings)} warnings")
-
-
-# ----------------------------------------------------------------------------------------------
-# Image headers (size without decoding)
-# ----------------------------------------------------------------------------------------------
-def image_size(path: str | Path) -> tuple[int, int]:
-    """``(width, height)`` of an image from its header (JPEG/PNG/BMP; others are decoded).
-
-    Why: the replay plan needs pixel sizes for hundreds of images up front; reading a few header
-    bytes is ~100x cheaper than decoding.  The size is the *stored* size (EXIF orientation is
-    ignored, as YOLO/COCO labels refer to stored pixels and frames decode with
-    ``IMREAD_IGNORE_ORIENTATION``).  Raises ``ValueError`` naming the path if unreadable.
-    """
-    path = Path(path)
-    with open(path, "rb") as f:
-        head = f.read(26)
-        if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
-            w, h = struct.unpack(">II", head[16:24])
-            return _checked_size(path, w, h)
-        if head[:2] == b"BM" and len(head) >= 26:
-            w, h = struct.unpack("<ii", head[18:26])
-            return _checked_size(path, w, abs(h))
-        if head[:2] == b"\xff\xd8":
-            f.seek(2)
-            size = _jpeg_sof_size(f)
-            if size is not None:
-                return _checked_size(path, *size)
-            raise ValueError(f"{path}: JPEG without a frame header (corrupt?)")
-    img = _decode(path)
-    if img is None:
-        raise ValueError(f"{path}: not a readable image")
-    return img.shape[1], img.shape[0]
-
-
-def _checked_size(path: Path, w: int, h: int) -> tuple[int, int]:
-    if w <= 0 or h <= 0 or w > 100_000 or h > 100_000:
-        raise ValueError(f"{path}: implausible image size {w}x{h}")
-    return int(w), int(h)
-
-
-def _jpeg_sof_size(f) -> tuple[int, int] | None:
-    while True:
-        b = f.read(1)
-        if not b:
-            return None
-        if b != b"\xff":
-            continue
-        marker = f.read(1)
-        while marker == b"\xff":
-            marker = f.read(1)
-        if not marker:
-            return None
-        m = marker[0]
-        if m == 0x00 or m == 0x01 or 0xD0 <= m <= 0xD8:
-            continue  # stuffed byte / markers without a length
-        if m in (0xD9, 0xDA):
-            return None  # end of image / start of scan before any frame header
-        raw = f.read(2)
-        if len(raw) < 2:
-            return None
-        (length,) = struct.unpack(">H", raw)
-        if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC):
-            data = f.read(5)
-            if len(data) < 5:
-                return None
-            h, w = struct.unpack(">HH", data[1:5])
-            return w, h
-        f.seek(length - 2, 1)
-
-
-def _decode(path: Path) -> np.ndarray | None:
-    """BGR uint8 decode that tolerates non-ASCII paths and never raises."""
-    try:
-        buf = np.fromfile(str(path), dtype=np.uint8)
-    except OSError:
-        return None
-    if buf.size == 0:
-        return None
-    try:
-        return cv2.imdecode(buf, _DECODE_FLAGS)
-    except cv2.error:
-        return None
-
-
-# ----------------------------------------------------------------------------------------------
-# data.yaml names (tiny YAML subset, no PyYAML)
-# ----------------------------------------------------------------------------------------------
-def _strip_comment(line: str) -> str:
-    quote = None
-    for i, ch in enumerate(line):
-        if quote:
-            if ch == quote:
-                quote = None
-        elif ch in "'\"":
-            quote = ch
-        elif ch == "#" and (i == 0 or line[i - 1].isspace()):
-            return line[:i]
-    return line
-
-
-def _unquote(s: str) -> str:
-    s = s.strip()
-    if len(s) >= 2 and s[0] == s[-1] and s[0] in "'\"":
-        inner = s[1:-1]
-        return inner.replace("''", "'") if s[0] == "'" else inner.replace('\\"', '"')
-    return s
-
-
-def _split_flow(s: str) -> list[str]:
-    """Split ``a, 'b, c', "d"`` at top-level commas, respecting quotes."""
-    items, cur, quote = [], [], None
-    for ch in s:
-        if quote:
-            cur.append(ch)
-            if ch == quote:
-                quote = None
-        elif ch in "'\"":
-            quote = ch
-            cur.append(ch)
-        elif ch == ",":
-            items.append("".join(cur))
-            cur = []
-        else:
-            cur.append(ch)
-    items.append("".join(cur))
-    return [it.strip() for it in items if it.strip()]
-
-
-def _split_key(item: str) -> tuple[str, str] | None:
-    """``0: fish`` -> ("0", "fish"); quoted values keep their colons."""
-    m = re.match(r"""^\s*(['"]?)([^'":]+)\1\s*:\s*(.*)$""", item)
-    if not m:
-        return None
-    return m.group(2).strip(), m.group(3).strip()
-
-
-def _names_from_mapping(pairs: list[tuple[str, str]], where: str) -> list[str]:
-    try:
-        keyed = sorted((int(k), _unquote(v)) for k, v in pairs)
-    except ValueError:
-        raise ValueError(f"{where}: 'names' mapping keys must be class indices") from None
-    return [v for _, v in keyed]
-
-
-def parse_yolo_names(text: str, where: str = "data.yaml") -> tuple[list[str] | None, int | None]:
-    """``(names, nc)`` from a YOLO ``data.yaml`` text.
-
-    Understands the forms seen in the wild: ``names: ['a', 'b']`` (also spanning lines),
-    ``names: {0: a, 1: b}``, and block lists (``- a``) or block mappings (``0: a``) below
-    ``names:``.  Returns ``(None, nc)`` if there is no ``names`` key.
-    """
-    lines = [_strip_comment(l).rstrip() for l in text.splitlines()]
-    nc = None
-    names = None
-    i = 0
-    while i < len(lines):
-        line = lines[i]
-        m_nc = re.match(r"^nc\s*:\s*(\d+)\s*$", line)
-        if m_nc:
-            nc = int(m_nc.group(1))
-        m = re.match(r"^names\s*:\s*(.*)$", line)
-        if not m:
-            i += 1
-            continue
-        rest = m.group(1).strip()
-        if rest and rest[0] in "[{":
-            close = "]" if rest[0] == "[" else "}"
-            buf = rest
-            while close not in _outside_quotes(buf) and i + 1 < len(lines):
-                i += 1
-                buf += " " + lines[i].strip()
-            inner = buf.strip()
-            if not inner.endswith(close):
-                raise ValueError(f"{where}: unterminated 'names:' {rest[0]}...{close}")
-            items = _split_flow(inner[1:-1])
-            if close == "]":
-                names = [_unquote(it) for it in items]
-            else:
-                pairs = [_split_key(it) for it in items]
-                if any(p is None for p in pairs):
-                    raise ValueError(f"{where}: cannot parse 'names: {{...}}'")
-                names = _names_from_mapping(pairs, where)  # type: ignore[arg-type]
-        elif rest == "":
-            seq: list[str] = []
-            pairs: list[tuple[str, str]] = []
-            while i + 1 < len(lines):
-                nxt = lines[i + 1]
-                if not nxt.strip():
-                    i += 1
-                    continue
-                stripped = nxt.strip()
-                indented = nxt[0].isspace()
-                if stripped.startswith("- ") or stripped == "-":
-                    seq.append(_unquote(stripped[1:]))
-                elif indented and _split_key(stripped):
-                    pairs.append(_split_key(stripped))  # type: ignore[arg-type]
-                else:
-                    break
-                i += 1
-            if seq and pairs:
-                raise ValueError(f"{where}: 'names:' mixes a list and a mapping")
-            names = seq if seq else _names_from_mapping(pairs, where)
-        else:
-            raise ValueError(f"{where}: cannot parse 'names: {rest}' (expected a list or mapping)")
-        i += 1
-    return names, nc
-
-
-def _outside_quotes(s: str) -> str:
-    out, quote = [], None
-    for ch in s:
-        if quote:
-            if ch == quote:
-                quote = None
-        elif ch in "'\"":
-            quote = ch
-        else:
-            out.append(ch)
-    return "".join(out)
-
-
-# ----------------------------------------------------------------------------------------------
-# Loading
-# ----------------------------------------------------------------------------------------------
-def load_dataset(path: str | Path, splits: Sequence[str] | None = None, images_dir: str | Path | None = None,
-                 strict: bool = False) -> Dataset:
-    """Load a YOLO directory or a COCO JSON file (auto-detected).
-
-    ``splits`` (YOLO): which split folders to use, in the given order; default all available in
-    the order train, valid (or val), test.  ``images_dir`` (COCO): where ``file_name`` is
-    relative to; default the JSON's directory (falling back to its ``images/`` or ``frames/``
-    subfolder, which is where :meth:`MissionReplay.write_frames` puts them).
-
-    Malformed label lines / annotations are *skipped* and recorded in ``Dataset.warnings`` (a
-    single ``UserWarning`` summarises them) -- one bad line in a 600-image set should not stop a
-    demo.  ``strict=True`` turns them into ``ValueError`` instead.  A missing path raises
-    ``FileNotFoundError``; an unrecognised layout raises ``ValueError``; unreadable images are
-    skipped and counted in ``Dataset.skipped``.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"data set not found: {path}")
-    if path.is_file():
-        if path.suffix.lower() == ".json":
-            ds = _load_coco(path, images_dir, strict)
-        elif path.name.lower() in ("data.yaml", "data.yml"):
-            ds = _load_yolo(path.parent, splits, strict)
-        else:
-            raise ValueError(f"{path}: not a data set (expected a YOLO directory, data.yaml or a COCO .json)")
-    else:
-        if _looks_like_yolo(path):
-            ds = _load_yolo(path, splits, strict)
-        else:
-            jsons = sorted(path.glob("*.json"))
-            if len(jsons) == 1:
-                ds = _load_coco(jsons[0], images_dir, strict)
-            else:
-                raise ValueError(
-                    f"{path}: not a YOLO data set (no data.yaml / split folders with images/) "
-                    f"and not a COCO directory ({len(jsons)} .json files; pass the JSON path)")
-    if ds.warnings:
-        warnings.warn(f"{ds.root}: {len(ds.warnings)} problem(s) worked around, e.g. {ds.warnings[0]}",
-                      UserWarning, stacklevel=2)
-    if not ds.images:
-        raise ValueError(f"{path}: no readable images ({ds.skipped} skipped)")
-    return ds
-
-
-def _looks_like_yolo(root: Path) -> bool:
-    if (root / "data.yaml").is_file() or (root / "data.yml").is_file():
-        return True
-    if (root / "images").is_dir():
-        return True
-    return any((root / s / "images").is_dir() for s in _SPLIT_ORDER)
-
-
-def _yolo_class_names(root: Path, strict: bool, warn: list[str]) -> tuple[list[str] | None, int | None]:
-    """Class names from ``data.yaml`` (or ``data.yml``), else ``classes.txt``/``names``/``obj.names``."""
-    nc = None
-    for y in (root / "data.yaml", root / "data.yml"):
-        if y.is_file():
-            names, nc = parse_yolo_names(y.read_text(encoding="utf-8", errors="replace"), str(y))
-            if names is not None:
-                if nc is not None and nc != len(names):
-                    msg = f"{y}: nc={nc} but {len(names)} names; using the names"
-                    if strict:
-                        raise ValueError(msg)
-                    warn.append(msg)
-                return names, nc
-            break
-    for fb in ("classes.txt", "names", "obj.names", "classes.names"):
-        p = root / fb
-        if p.is_file():
-            text = p.read_text(encoding="utf-8", errors="replace")
-            return [l.strip() for l in text.splitlines() if l.strip()], nc
-    return None, nc
-
-
-def _yolo_split_dirs(root: Path, splits: Sequence[str] | None) -> list[tuple[str, Path, Path]]:
-    """``(split, images_dir, labels_dir)`` for Roboflow (split/images) and Ultralytics (images/split) layouts."""
-    found: dict[str, tuple[Path, Path]] = {}
-    for s in _SPLIT_ORDER:
-        if (root / s / "images").is_dir():
-            found[s] = (root / s / "images", root / s / "labels")
-        elif (root / "images" / s).is_dir():
-            found[s] = (root / "images" / s, root / "labels" / s)
-    if not found and (root / "images").is_dir():
-        found[""] = (root / "images", root / "labels")
-    if not found:
-        raise ValueError(f"{root}: no image folders (expected train/images, valid/images, test/images or images/)")
-    if splits is None:
-        order = list(found)
-    else:
-        order = []
-        for s in splits:
-            key = s if s in found else ("val" if s == "valid" and "val" in found else
-                                        "valid" if s == "val" and "valid" in found else None)
-            if key is None:
-                raise ValueError(f"{root}: split {s!r} not found (available: {', '.join(found) or 'none'})")
-            order.append(key)
-    return [(s, *found[s]) for s in order]
-
-
-def _parse_yolo_label_file(lp: Path, w: int, h: int, n_classes: int | None, strict: bool,
-                           warn: list[str], dropped: list[int]) -> list[Box]:
-    boxes: list[Box] = []
-    text = lp.read_text(encoding="utf-8", errors="replace")  # one file at a time: no-final-newline safe
-    for ln, raw in enumerate(text.splitlines(), 1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
-        problem = None
-        vals: list[float] = []
-        try:
-            vals = [float(p) for p in parts]
-            if not all(math.isfinite(v) for v in vals):
-                raise ValueError
-        except ValueError:
-            problem = "non-numeric value"
-        if problem is None:
-            if len(vals) < 5:
-                problem = f"expected 'class cx cy w h', got {len(vals)} values"
-            elif len(vals) > 5 and (len(vals) - 1) % 2:
-                problem = f"odd number of polygon coordinates ({len(vals) - 1})"
-            elif vals[0] != int(vals[0]) or vals[0] < 0:
-                problem = f"bad class index {parts[0]!r}"
-            elif n_classes is not None and int(vals[0]) >= n_classes:
-                problem = f"class index {int(vals[0])} >= {n_classes} classes"
-        if problem is None:
-            c = int(vals[0])
-            if len(vals) == 5:
-                cx, cy, bw, bh = vals[1:]
-                x1, y1, x2, y2 = cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2
-            else:  # segmentation polygon: use its bounding box
-                xs, ys = vals[1::2], vals[2::2]
-                x1, y1, x2, y2 = min(xs), min(ys), max(xs), max(ys)
-            x1, x2 = (min(max(v, 0.0), 1.0) * w for v in (x1, x2))
-            y1, y2 = (min(max(v, 0.0), 1.0) * h for v in (y1, y2))
-            if x2 - x1 <= 0 or y2 - y1 <= 0:
-                dropped[0] += 1  # e.g. "4 0.58 0.29 0 0" in the aquarium set: not an error
-            else:
-                boxes.append((c, x1, y1, x2, y2))
-        if problem is not None:
-            msg = f"{lp}:{ln}: {problem}: {line[:60]!r}"
-            if strict:
-                raise ValueError(msg)
-            warn.append(msg + " (skipped)")
-    return boxes
-
-
-def _load_yolo(root: Path, splits: Sequence[str] | None, strict: bool) -> Dataset:
-    warn: list[str] = []
-    names, nc = _yolo_class_names(root, strict, warn)
-    n_classes = len(names) if names is not None else nc
-    images: list[DatasetImage] = []
-    skipped = 0
-    dropped = [0]
-    for split, img_dir, lab_dir in _yolo_split_dirs(root, splits):
-        files = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in _IMAGE_EXTS and p.is_file())
-        for ip in files:
-            try:
-                w, h = image_size(ip)
-            except (OSError, ValueError) as e:
-                skipped += 1
-                warn.append(f"{ip}: unreadable image skipped ({e})")
-                continue
-            lp = lab_dir / (ip.stem + ".txt")
-            boxes = _parse_yolo_label_file(lp, w, h, n_classes, strict, warn, dropped) if lp.is_file() else []
-            images.append(DatasetImage(ip, w, h, boxes, split))
-    if names is None:
-        top = max((b[0] for im in images for b in im.boxes), default=-1)
-        names = [f"class_{i}" for i in range(max(top + 1, nc or 0))]
-        warn.append(f"{root}: no class names (data.yaml/classes.txt); using {names[:3]}...")
-    return Dataset(list(names), images, root, "yolo", warn, skipped, dropped[0])
-
-
-def _load_coco(jp: Path, images_dir: str | Path | None, strict: bool) -> Dataset:
-    try:
-        data = json.loads(jp.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{jp}: invalid JSON ({e})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("images"), list):
-        raise ValueError(f"{jp}: not a COCO file (no 'images' list)")
-    cats = data.get("categories") or []
-    try:
-        cats = sorted(cats, key=lambda c: int(c["id"]))
-        cat_index = {int(c["id"]): i for i, c in enumerate(cats)}
-        names = [str(c.get("name", f"class_{c['id']}")) for c in cats]
-    except (KeyError, TypeError, ValueError):
-        raise ValueError(f"{jp}: malformed 'categories'") from None
-    warn: list[str] = []
-    if images_dir is not None:
-        bases = [Path(images_dir)]
-        if not bases[0].is_dir():
-            raise FileNotFoundError(f"COCO image folder not found: {bases[0]}")
-    else:
-        bases = [jp.parent, jp.parent / "images", jp.parent / "frames"]
-    by_id: dict[int, DatasetImage] = {}
-    order: list[int] = []
-    skipped = dropped = 0
-    for k, im in enumerate(data["images"]):
-        try:
-            iid, fname = int(im["id"]), str(im["file_name"])
-        except (KeyError, TypeError, ValueError):
-            msg = f"{jp}: images[{k}] lacks id/file_name"
-            if strict:
-                raise ValueError(msg) from None
-            warn.append(msg + " (skipped)")
-            skipped += 1
-            continue
-        ip = next((b / fname for b in bases if (b / fname).is_file()), bases[0] / fname)
-        try:
-            hw = image_size(ip)
-        except (OSError, ValueError) as e:
-            skipped += 1
-            warn.append(f"{ip}: unreadable image skipped ({e})")
-            continue
-        w, h = int(im.get("width") or hw[0]), int(im.get("height") or hw[1])
-        if (w, h) != hw:
-            warn.append(f"{ip}: JSON says {w}x{h}, file is {hw[0]}x{hw[1]}; using the JSON size")
-        by_id[iid] = DatasetImage(ip, w, h, [], "")
-        order.append(iid)
-    for k, a in enumerate(data.get("annotations") or []):
-        problem = None
-        try:
-            iid, cid = int(a["image_id"]), int(a["category_id"])
-            x, y, bw, bh = (float(v) for v in a["bbox"])
-        except (KeyError, TypeError, ValueError):
-            problem = "lacks image_id/category_id/bbox [x,y,w,h]"
-        else:
-            if cid not in cat_index:
-                problem = f"unknown category_id {cid}"
-            elif iid not in by_id:
-                continue  # its image was skipped (already counted) or is absent
-        if problem is not None:
-            msg = f"{jp}: annotations[{k}] {problem}"
-            if strict:
-                raise ValueError(msg)
-            warn.append(msg + " (skipped)")
-            continue
-        im = by_id[iid]
-        x1, y1 = max(0.0, x), max(0.0, y)
-        x2, y2 = min(float(im.width), x + bw), min(float(im.height), y + bh)
-        if x2 > x1 and y2 > y1:
-            im.boxes.append((cat_index[cid], x1, y1, x2, y2))
-        else:
-            dropped += 1
-    return Dataset(names, [by_id[i] for i in order], jp, "coco", warn, skipped, dropped)
-
-
-# ----------------------------------------------------------------------------------------------
-# Synthetic stream (no data set)
-# ----------------------------------------------------------------------------------------------
-_SYNTH_CLASSES = ["fish", "circle", "square", "triangle"]
-
-
-def synthetic_dataset(seed: int = 0, n_boring: int = 72, n_interesting: int = 12,
-                      scene_size: tuple[int, int] = (480, 360)) -> Dataset:
-    """Procedural stand-in for a data set: water-like textured scenes with dull "fish" ellipses,
-    some with one or two bright shapes (circle/square/triangle) as the interesting objects.
-
-    Scenes are only *described* here (geometry + a seed); pixels are rendered on demand by the
-    replay, exactly like decoding a photo.  Boxes are exact pixel bounds of the drawn shapes.
-    """
-    rng = np.random.default_rng([_seed_word(seed), 0x53594E])
-    W, H = scene_size
-    images, scenes = [], []
-    kinds = ["boring"] * n_boring + ["interesting"] * n_interesting
-    for k, kind in enumerate(kinds):
-        spec = {"seed": int(rng.integers(2**31)), "size": (W, H), "fish": [], "shapes": []}
-        boxes: list[Box] = []
-        for _ in range(int(rng.integers(2, 7))):
-            a = int(rng.integers(14, 30))
-            b = max(5, int(a * rng.uniform(0.35, 0.5)))
-            reach = int(a * 1.6) + 2  # body half-length + tail
-            cx, cy = int(rng.integers(reach, W - reach)), int(rng.integers(b + 8, H - b - 8))
-            d = 1 if rng.random() < 0.5 else -1
-            col = tuple(int(v) for v in rng.integers(60, 140, 3))
-            spec["fish"].append((cx, cy, a, b, d, col))
-            tx, bb = cx - d * (a + int(a * 0.6)), int(b * 1.2)  # tail tip x, tail half-height
-            # drawn pixels span [min, max] inclusive -> continuous box [min, max + 1)
-            boxes.append((0, float(min(cx - a, tx)), float(cy - bb), float(max(cx + a, tx) + 1), float(cy + bb + 1)))
-        if kind == "interesting":
-            for _ in range(int(rng.integers(1, 3))):
-                cls = int(rng.integers(1, 4))
-                r = int(rng.integers(18, 40))
-                cx, cy = int(rng.integers(int(0.3 * W), int(0.7 * W))), int(rng.integers(int(0.3 * H), int(0.7 * H)))
-                hue = [(40, 40, 235), (40, 220, 240), (230, 60, 230), (60, 230, 60)][int(rng.integers(4))]
-                spec["shapes"].append((cls, cx, cy, r, hue))
-                boxes.append((cls, float(cx - r), float(cy - r), float(cx + r + 1), float(cy + r + 1)))
-        images.append(DatasetImage(Path("synthetic") / f"scene_{k:04d}", W, H, boxes, "synthetic"))
-        scenes.append(spec)
-    return Dataset(list(_SYNTH_CLASSES), images, Path("synthetic"), "synthetic", [], 0, 0, scenes)
-
-
-def _render_scene(spec: dict) -> np.ndarray:
-    W, H = spec["size"]
-    rng = np.random.default_rng(spec["seed"])
-    base = np.empty((5, 7, 3), np.float32)
-    base[..., 0] = rng.uniform(110, 190, (5, 7))  # B
-    base[..., 1] = rng.uniform(70, 150, (5, 7))   # G
-    base[..., 2] = rng.uniform(15, 60, (5, 7))    # R
-    img = cv2.resize(base, (W, H), interpolation=cv2.INTER_CUBIC)
-    fine = cv2.resize(rng.uniform(-1, 1, (H // 6 + 1, W // 6 + 1)).astype(np.float32), (W, H),
-                      interpolation=cv2.INTER_LINEAR)
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    ph = rng.uniform(0, 6.283, 2)
-    caustic = np.sin(xx / 13.0 + ph[0] + 2 * np.sin(yy / 29.0)) * np.sin(yy / 17.0 + ph[1])
-    tex = 22 * fine + 12 * caustic
-    img = np.clip(img + tex[..., None], 0, 255).astype(np.uint8)
-    for cx, cy, a, b, d, col in spec["fish"]:
-        tx, bb = cx - d * (a + int(a * 0.6)), int(b * 1.2)
-        pts = np.array([[cx - d * int(a * 0.6), cy], [tx, cy - bb], [tx, cy + bb]], np.int32)
-        cv2.fillPoly(img, [pts], col)
-        cv2.ellipse(img, (cx, cy), (a, b), 0, 0, 360, col, -1)
-    for cls, cx, cy, r, col in spec["shapes"]:
-        if cls == 1:
-            cv2.circle(img, (cx, cy), r, col, -1)
-        elif cls == 2:
-            cv2.rectangle(img, (cx - r, cy - r), (cx + r, cy + r), col, -1)
-        else:
-            pts = np.array([[cx, cy - r], [cx - r, cy + r], [cx + r, cy + r]], np.int32)
-            cv2.fillPoly(img, [pts], col)
-    return img
-
-
 def _draw_overlay(img: np.ndarray, text: str) -> None:
     h, w = img.shape[:2]
     (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 1.0, 1)
@@ -690,10 +87,6 @@ class Segment:
     windows: np.ndarray
     blur: float
     noise: float
-
-
-def _seed_word(seed: int) -> int:
-    return int(seed) % (2**63)
 
 
 def _parse_gap(gap) -> tuple[str, float, float]:
@@ -748,7 +141,7 @@ class MissionReplay:
                  boring_reuse: int = 1, min_visible: float = 0.25, min_side: float = 4.0,
                  blur: tuple[float, float] = (0.3, 0.9), noise: tuple[float, float] = (1.0, 3.0)):
         self.seed = int(seed)
-        self._sw = _seed_word(seed)
+        self._sw = seed_word(seed)
         w, h = (int(v) for v in size)
         if w < 8 or h < 8:
             raise ValueError(f"size must be at least 8x8, got {w}x{h}")
@@ -1040,9 +433,9 @@ class MissionReplay:
         seg = self.segments[si]
         im = self.dataset.images[seg.image_index]
         if self.synthetic:
-            img = _render_scene(self.dataset.scenes[seg.image_index])  # type: ignore[index]
+            img = render_scene(self.dataset.scenes[seg.image_index])  # type: ignore[index]
         else:
-            img = _decode(im.path)
+            img = read_image(im.path)
         if img is None:
             self._cache_key, self._cache_img = si, None
             if si not in self._failed_segments:
@@ -1092,7 +485,7 @@ class MissionReplay:
         out += np.float32(0.5)
         img = np.clip(out, 0, 255, out=out).astype(np.uint8)
         if self.synthetic:
-            _draw_overlay(img, _SYNTHETIC_OVERLAY)
+            _draw_overlay(img, SYNTHETIC_OVERLAY)
         cls = self._frame_cls[i]
         return ReplayFrame(
             index=i,
@@ -1171,12 +564,12 @@ def replay_from_config(cfg, size: tuple[int, int] | None = None) -> MissionRepla
     """The mission replay the ``[replay]`` section describes (synthetic if no data set is found)."""
     from shared.config import ConfigError
 
-    r, cam = cfg["replay"], cfg["camera"]
-    size = size or (cam["width"] or 320, cam["height"] or 320)
-    kw = dict(size=size, seed=r["seed"], boring_classes=tuple(r["boring"]),
-              interesting_classes=tuple(r["interesting"]) or None, max_images=r["max_images"] or None)
-    if r["dataset"]:
-        if not Path(r["dataset"]).exists():
-            raise ConfigError(f"replay.dataset: {r['dataset']} does not exist")
-        return MissionReplay(load_dataset(r["dataset"]), **kw)
+    r, cam = cfg.replay, cfg.camera
+    size = size or (cam.width or 320, cam.height or 320)
+    kw = dict(size=size, seed=r.seed, boring_classes=tuple(r.boring),
+              interesting_classes=tuple(r.interesting) or None, max_images=r.max_images or None)
+    if r.dataset:
+        if not Path(r.dataset).exists():
+            raise ConfigError(f"replay.dataset: {r.dataset} does not exist")
+        return MissionReplay(load_dataset(r.dataset), **kw)
     return MissionReplay.default(**kw)

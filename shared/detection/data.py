@@ -1,6 +1,6 @@
 """Detection data for the few-shot detector: class remapping, cached features, COCO AP, progress.
 
-Pure helpers (no network): the data set is read with :func:`shared.data.replay.load_dataset` (YOLO or
+Pure helpers (no network): the data set is read with :func:`shared.data.datasets.load_dataset` (YOLO or
 COCO JSON); AP is computed by pycocotools, never by hand.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ import torch
 from torchvision.models.detection.image_list import ImageList
 
 from shared.detection.model import imagenet_rgb_tensor, last_layer, read_bgr
-from shared.data.replay import DatasetImage, load_dataset
+from shared.data.datasets import load_dataset
 
 
 # ---------------------------------------------------------------------------------------------
