@@ -43,3 +43,25 @@ def test_detector_rows_name_the_bare_imprint_beside_the_default(tmp_path):
     assert len(rows) == 2
     assert "| none in 60 s (1.20; 0.80) | <= 15 |" in rows[0]
     assert "first_head_iters = 0" in rows[1] and "| 1.01 (0.81; 0.40) |" in rows[1]
+
+
+def test_protocol_figures_keep_the_wire_bytes_and_name_the_bad_field(tmp_path):
+    from benchmarks.protocol import bench_protocol, markdown_table
+
+    pr = bench_protocol(budget_s=0.2)
+    ours = pr["candidates"]["declared (shared/wire/protocol.py)"]
+    assert ours["errors"] == {"seq": "seq: -1 out of range [0, 9223372036854775807]",
+                              "robot": "robot: 'a/b' is not an id of 1-64 characters [A-Za-z0-9_-]",
+                              "boxes": "boxes[0].label: empty"}
+    for row in pr["candidates"].values():  # every candidate is a fair one: same bytes, refuses each bad field
+        assert row["scene_bytes_identical"] and row["frame_bytes_identical"]
+        assert "ACCEPTED" not in row["errors"].values() and row["scene_decode_us"] > 0
+    assert 25_000 < pr["jpeg_bytes"] < 40_000 and len(markdown_table(pr)) == 4 + len(pr["candidates"])
+    results = {"machine": {"processor": "x", "cpus": 2, "torch": "t", "torch_threads": 1, "date": "d"},
+               "filter": {"input_size": 320, "memory_size": 100, "frames_per_s": 20.0, "target_frames_per_s": 20,
+                          "backbone_ms_median": 36.0, "memory_ms_median": 7.0, "memory_to_backbone": 0.19,
+                          "feature_shape": [320, 10, 10]},
+               "memory": {}, "mission": {}, "detector": {"skipped": "no checkpoint"}, "protocol": pr}
+    write_markdown(results, tmp_path / "README.md")
+    rows = [r for r in (tmp_path / "README.md").read_text().splitlines() if r.startswith("| wire ")]
+    assert len(rows) == 2 and all("shared/wire/protocol.py (" in r and "pydantic" in r for r in rows)

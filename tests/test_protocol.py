@@ -1,11 +1,14 @@
 """The wire contract: round trips, and a precise error for every kind of bad message."""
+import dataclasses
+import struct
 import time
 
 import msgpack
 import pytest
 
-from shared.wire.protocol import (MAX_JPEG_BYTES, MESSAGE_TYPES, Annotation, Feedback, FeedbackAck, Frame, Keys,
-                             ProtocolError, Scene, SceneAck, Status, decode)
+from shared.wire.protocol import (MAX_JPEG_BYTES, MESSAGE_TYPES, Annotation, Detections, Feedback, FeedbackAck, Frame,
+                                  FrameScore, HeadUpdate, Keys, Message, ProtocolError, Scene, SceneAck, Status,
+                                  TrainerStatus, UInt, decode, message)
 
 JPEG = b"\xff\xd8\xff\xe0" + b"\0" * 16 + b"\xff\xd9"
 
@@ -20,6 +23,7 @@ def good_messages():
         Status("robot1", "filter", now, 12.5, {"outbox_count": 3, "mode": "adaptive"}),
         Annotation("a-1", "robot1", 7, "robot1/7", 320, 240, [{"box": [0, 0, 10, 10], "label": "starfish"}], now),
         FeedbackAck("robot1", 3, "log-a"),
+        FrameScore("robot1", 3, now, 0.25, 0.75, 1),
     ]
 
 
@@ -27,14 +31,175 @@ def good_messages():
 def test_round_trip(msg):
     back = decode(type(msg), msg.encode())
     assert back == decode(type(msg), back.encode())
-    for name in msg.SPEC:
-        if name != "boxes":
-            assert getattr(back, name) == getattr(msg, name)
+    for f in dataclasses.fields(msg):
+        if f.name != "boxes":
+            assert getattr(back, f.name) == getattr(msg, f.name)
 
 
 def test_every_type_is_registered():
     assert set(MESSAGE_TYPES) == {"frame", "scene", "scene_ack", "feedback", "feedback_ack", "status", "annotation",
-                                  "head", "detections", "trainer_status"}
+                                  "head", "detections", "trainer_status", "frame_score"}
+
+
+
+# The wire format is frozen: each message type encoded as the hand-written checks did before the
+# messages were declared once. A change here is a change of the contract (docs/protocol.md).
+GOLDEN_JPEG = b"\xff\xd8\xff\xe0" + bytes(range(16)) + b"\xff\xd9"
+GOLDEN_T = 1700000000.25
+
+
+def golden_messages():
+    j, t = GOLDEN_JPEG, GOLDEN_T
+    return {
+        "frame": Frame("robot1", 3, t, j, 320, 240),
+        "frame_int_stamp": Frame("r-2", 0, 5, j, 1, 1),           # an int in a float field stays an int
+        "scene_defaults": Scene("robot1", 1700000000123, t, 0.8, j, 320, 240),
+        "scene_full": Scene("robot1", 7, t, 0.75, j, 640, 480, source="memory+detector", memory_score=0.5,
+                            boxes=[{"box": [1, 2, 3, 4], "label": "fish", "score": 0.9},
+                                   {"box": [10.5, 20.0, 30.25, 40.0], "label": "starfish"}],
+                            head_version=4, frame_seq=99),
+        "scene_ack": SceneAck("robot1", 7),
+        "feedback": Feedback("robot1", 7, "uninteresting", "fb-1", 3, 1, "log-a"),
+        "feedback_ack": FeedbackAck("robot1", 3, "log-a"),
+        "status": Status("robot1", "filter", t, 12.5, {"outbox_count": 3, "mode": "adaptive", "last_score": 0.25}),
+        "status_defaults": Status("robot1", "camera", t),
+        "annotation": Annotation("a-1", "robot1", 7, "robot1/7", 320, 240,
+                                 [{"box": [0, 0, 10, 10], "label": "starfish", "score": 1.0}], t),
+        "head": HeadUpdate(3, "model-abc", ["__background__", "fish", ""], 20.0,
+                           {"cls_weight": {"dtype": "float16", "shape": [3, 2], "data": struct.pack("<6e", *[0.5] * 6)},
+                            "active": {"dtype": "bool", "shape": [3], "data": b"\x00\x01\x00"}},
+                           "ab" * 32, t, 17),
+        "detections": Detections("robot1", 12, t, [{"box": [1.0, 2.0, 3.0, 4.0], "label": "fish", "score": 0.5}],
+                                 head_version=2, model_id="model-abc", width=320, height=240, latency_s=0.03,
+                                 informed=["fish"]),
+        "detections_defaults": Detections("robot1", 12, t, []),
+        "trainer_status": TrainerStatus(t, "training", iteration=40, loss=0.125, head_version=2, model_id="model-abc",
+                                        classes={"fish": 3}, pool_images=5, it_per_s=11.5, annotations=6,
+                                        bad_messages=1),
+        "trainer_status_defaults": TrainerStatus(t, "idle"),
+        "frame_score": FrameScore("robot1", 42, t, 0.5, 0.75, 7),
+        "frame_score_ints": FrameScore("r2", 0, 3, 0, 1, 1),
+    }
+
+
+GOLDEN = {  # encode().hex() by the hand-written SPEC checks of cf9c14a (frame_score: by its first, SPEC-style code)
+    "frame": (
+        "88a17601a474797065a56672616d65a5726f626f74a6726f626f7431a373657103a57374616d70cb41d954fc40100000a46a"
+        "706567c416ffd8ffe0000102030405060708090a0b0c0d0e0fffd9a57769647468cd0140a6686569676874ccf0"
+    ),
+    "frame_int_stamp": (
+        "88a17601a474797065a56672616d65a5726f626f74a3722d32a373657100a57374616d7005a46a706567c416ffd8ffe00001"
+        "02030405060708090a0b0c0d0e0fffd9a5776964746801a668656967687401"
+    ),
+    "scene_defaults": (
+        "8ea17601a474797065a57363656e65a5726f626f74a6726f626f7431a3736571cf0000018bcfe5687ba57374616d70cb41d9"
+        "54fc40100000a573636f7265cb3fe999999999999aa46a706567c416ffd8ffe0000102030405060708090a0b0c0d0e0fffd9"
+        "a57769647468cd0140a6686569676874ccf0a6736f75726365a66d656d6f7279ac6d656d6f72795f73636f7265cb00000000"
+        "00000000a5626f78657390ac686561645f76657273696f6e00a96672616d655f73657100"
+    ),
+    "scene_full": (
+        "8ea17601a474797065a57363656e65a5726f626f74a6726f626f7431a373657107a57374616d70cb41d954fc40100000a573"
+        "636f7265cb3fe8000000000000a46a706567c416ffd8ffe0000102030405060708090a0b0c0d0e0fffd9a57769647468cd02"
+        "80a6686569676874cd01e0a6736f75726365af6d656d6f72792b6465746563746f72ac6d656d6f72795f73636f7265cb3fe0"
+        "000000000000a5626f7865739283a3626f789401020304a56c6162656ca466697368a573636f7265cb3feccccccccccccd82"
+        "a3626f7894cb4025000000000000cb4034000000000000cb403e400000000000cb4044000000000000a56c6162656ca87374"
+        "617266697368ac686561645f76657273696f6e04a96672616d655f73657163"
+    ),
+    "scene_ack": "84a17601a474797065a97363656e655f61636ba5726f626f74a6726f626f7431a373657107",
+    "feedback": (
+        "89a17601a474797065a8666565646261636ba5726f626f74a6726f626f7431a373657107a776657264696374ad756e696e74"
+        "6572657374696e67a26964a466622d31a46673657103a561636b656401a565706f6368a56c6f672d61"
+    ),
+    "feedback_ack": (
+        "85a17601a474797065ac666565646261636b5f61636ba5726f626f74a6726f626f7431a46673657103a565706f6368a56c6f"
+        "672d61"
+    ),
+    "status": (
+        "87a17601a474797065a6737461747573a5726f626f74a6726f626f7431a773657276696365a666696c746572a57374616d70"
+        "cb41d954fc40100000a3667073cb4029000000000000a8636f756e7465727383ac6f7574626f785f636f756e7403a46d6f64"
+        "65a86164617074697665aa6c6173745f73636f7265cb3fd0000000000000"
+    ),
+    "status_defaults": (
+        "87a17601a474797065a6737461747573a5726f626f74a6726f626f7431a773657276696365a663616d657261a57374616d70"
+        "cb41d954fc40100000a3667073cb0000000000000000a8636f756e7465727380"
+    ),
+    "annotation": (
+        "8aa17601a474797065aa616e6e6f746174696f6ea26964a3612d31a5726f626f74a6726f626f7431a373657107a5696d6167"
+        "65a8726f626f74312f37a57769647468cd0140a6686569676874ccf0a5626f7865739183a3626f789400000a0aa56c616265"
+        "6ca87374617266697368a573636f7265cb3ff0000000000000a57374616d70cb41d954fc40100000"
+    ),
+    "head": (
+        "8aa17601a474797065a468656164a776657273696f6e03a86d6f64656c5f6964a96d6f64656c2d616263aa736c6f745f6e61"
+        "6d657393ae5f5f6261636b67726f756e645f5fa466697368a0a57363616c65cb4034000000000000a774656e736f727382aa"
+        "636c735f77656967687483a56474797065a7666c6f61743136a57368617065920302a464617461c40c003800380038003800"
+        "380038a661637469766583a56474797065a4626f6f6ca573686170659103a464617461c403000100a8636865636b73756dd9"
+        "4061626162616261626162616261626162616261626162616261626162616261626162616261626162616261626162616261"
+        "626162616261626162616261626162a57374616d70cb41d954fc40100000a9697465726174696f6e11"
+    ),
+    "detections": (
+        "8ca17601a474797065aa646574656374696f6e73a5726f626f74a6726f626f7431a37365710ca57374616d70cb41d954fc40"
+        "100000a5626f7865739183a3626f7894cb3ff0000000000000cb4000000000000000cb4008000000000000cb401000000000"
+        "0000a56c6162656ca466697368a573636f7265cb3fe0000000000000ac686561645f76657273696f6e02a86d6f64656c5f69"
+        "64a96d6f64656c2d616263a57769647468cd0140a6686569676874ccf0a96c6174656e63795f73cb3f9eb851eb851eb8a869"
+        "6e666f726d656491a466697368"
+    ),
+    "detections_defaults": (
+        "8ca17601a474797065aa646574656374696f6e73a5726f626f74a6726f626f7431a37365710ca57374616d70cb41d954fc40"
+        "100000a5626f78657390ac686561645f76657273696f6e00a86d6f64656c5f6964a0a5776964746800a668656967687400a9"
+        "6c6174656e63795f73cb0000000000000000a8696e666f726d656490"
+    ),
+    "trainer_status": (
+        "8da17601a474797065ae747261696e65725f737461747573a57374616d70cb41d954fc40100000a57374617465a874726169"
+        "6e696e67a9697465726174696f6e28a46c6f7373cb3fc0000000000000ac686561645f76657273696f6e02a86d6f64656c5f"
+        "6964a96d6f64656c2d616263a7636c617373657381a46669736803ab706f6f6c5f696d6167657305a869745f7065725f73cb"
+        "4027000000000000ab616e6e6f746174696f6e7306ac6261645f6d6573736167657301"
+    ),
+    "trainer_status_defaults": (
+        "8da17601a474797065ae747261696e65725f737461747573a57374616d70cb41d954fc40100000a57374617465a469646c65"
+        "a9697465726174696f6e00a46c6f7373cb0000000000000000ac686561645f76657273696f6e00a86d6f64656c5f6964a0a7"
+        "636c617373657380ab706f6f6c5f696d6167657300a869745f7065725f73cb0000000000000000ab616e6e6f746174696f6e"
+        "7300ac6261645f6d6573736167657300"
+    ),
+    "frame_score": (
+        "88a17601a474797065ab6672616d655f73636f7265a5726f626f74a6726f626f7431a37365712aa57374616d70cb41d954fc"
+        "40100000a66d656d6f7279cb3fe0000000000000a56675736564cb3fe8000000000000a5636f756e7407"
+    ),
+    "frame_score_ints": (
+        "88a17601a474797065ab6672616d655f73636f7265a5726f626f74a27232a373657100a57374616d7003a66d656d6f727900"
+        "a5667573656401a5636f756e7401"
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(golden_messages()))
+def test_wire_bytes_are_unchanged(name):
+    msg = golden_messages()[name]
+    assert msg.encode().hex() == GOLDEN[name]  # encode() also decodes: the old bytes still read
+
+
+def test_every_type_has_golden_bytes():
+    assert {m.TYPE for m in golden_messages().values()} == set(MESSAGE_TYPES)
+
+
+def test_a_field_without_a_wire_type_is_refused_at_declaration():
+    with pytest.raises(TypeError, match="Untyped.count: annotate it with a wire type"):
+        @message("untyped")
+        class Untyped(Message):
+            count: int
+    with pytest.raises(TypeError, match="declared twice"):
+        @message("frame")
+        class Frame2(Message):
+            n: UInt
+    assert "untyped" not in MESSAGE_TYPES and MESSAGE_TYPES["frame"] is Frame
+
+
+def test_decode_refuses_a_class_that_is_not_declared():
+    @dataclasses.dataclass(frozen=True)
+    class Loose(Message):
+        TYPE = "frame"
+        robot: str
+    with pytest.raises(TypeError, match="not declared"):
+        decode(Loose, golden_messages()["frame"].encode())
 
 
 def wire(msg, **changes):
@@ -176,6 +341,7 @@ def test_keys():
     assert k.feedback_ack("r1") == "airint/r1/feedback-ack"
     assert k.feedback_ack() == "airint/*/feedback-ack"
     assert k.status("r1") == "airint/r1/status"
+    assert k.score("r1") == "airint/r1/score"
     assert k.alive("r1", "filter") == "airint/alive/r1/filter"
     assert k.annotation() == "airint/base/annotation"
     assert k.parse_alive("airint/alive/r1/filter") == ("r1", "filter")

@@ -1,17 +1,20 @@
 """The wire contract between robot and base: key expressions and message types.
 
-Every message is a msgpack map carrying ``v`` (schema version) and ``type``. ``decode`` checks
-the version, the type, every field's type, the required fields and their sizes, and raises
-:class:`ProtocolError` naming the field, so a service logs and counts a bad message instead of
-dying from it. docs/protocol.md is the human-readable version of this module.
+Every message is a msgpack map carrying ``v`` (schema version) and ``type``. Each message type is
+declared once, as a frozen dataclass whose annotations are wire types (``UInt``, ``Jpeg``,
+``Boxes``, ...: a Python type plus the checks that bound it). ``decode`` checks the version, the
+type, then every field against its declaration (presence unless it has a default, type, range,
+size) and raises :class:`ProtocolError` naming the field, so a service logs and counts a bad
+message instead of dying from it. docs/protocol.md is the human-readable version of this module.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
 import re
+import typing
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Annotated, Any, Callable, ClassVar, TypeVar
 
 import msgpack
 
@@ -95,6 +98,10 @@ class Keys:
 
     def detections(self, robot: str) -> str:
         return f"{self.prefix}/{robot}/detections"
+
+    # robot-local: the filter's per-frame scores (what `airint eval mission` records)
+    def score(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/score"
 
     def trainer_status(self) -> str:
         return f"{self.prefix}/base/trainer/status"
@@ -248,18 +255,52 @@ def _check_tensors(name: str, v: Any) -> dict:
     return out
 
 
-_CHECKERS = {
-    "robot": check_robot_id,
-    "id": check_id,
-    "str": _check_str,
-    "int": _check_int,
-    "float": _check_float,
-    "jpeg": _check_jpeg,
-    "boxes": _check_boxes,
-    "counters": _check_counters,
-    "names": _check_names,
-    "tensors": _check_tensors,
-}
+# ---------------------------------------------------------------------------------------------
+# Wire types: a Python type and the checks ``decode`` runs on the field, in order. A check is
+# ``check(field name, value) -> value`` (it may normalise: an int into a float) and raises
+# ProtocolError naming the field. ``Annotated[UInt, at_least(1)]`` adds a limit to a type.
+# ---------------------------------------------------------------------------------------------
+Check = Callable[[str, Any], Any]
+
+
+def at_least(lo: int) -> Check:
+    def check(name: str, v: Any) -> Any:
+        if v < lo:
+            raise ProtocolError(f"{name}: must be >= {lo}")
+        return v
+    return check
+
+
+def one_of(choices: tuple) -> Check:
+    def check(name: str, v: Any) -> Any:
+        if v not in choices:
+            raise ProtocolError(f"{name}: {v!r} not one of {list(choices)}")
+        return v
+    return check
+
+
+def non_empty(name: str, v: Any) -> Any:
+    if not v:
+        raise ProtocolError(f"{name}: empty")
+    return v
+
+
+def _background_first(name: str, v: list) -> list:
+    if not v or v[0] != "__background__":
+        raise ProtocolError(f"{name}: slot 0 must be '__background__'")
+    return v
+
+
+RobotId = Annotated[str, check_robot_id]                      # an id that is not a reserved chunk
+Id = Annotated[str, check_id]                                 # [A-Za-z0-9_-]{1,64}: becomes a key chunk
+Str = Annotated[str, _check_str]                              # at most MAX_STR characters
+UInt = Annotated[int, _check_int]                             # 0 <= n <= 2**63 - 1, not a bool
+Float = Annotated[float, _check_float]                        # finite; an int is read as a float
+Jpeg = Annotated[bytes, _check_jpeg]                          # SOI marker, at most MAX_JPEG_BYTES
+Boxes = Annotated[list[dict], _check_boxes]                   # [{box: [x1, y1, x2, y2], label, score}]
+Counters = Annotated[dict[str, float | str], _check_counters]  # name -> number or short string
+Names = Annotated[list[str], _check_names]                    # short strings, at most MAX_SLOTS
+Tensors = Annotated[dict[str, dict], _check_tensors]          # name -> {dtype, shape, data}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -267,10 +308,11 @@ _CHECKERS = {
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Message:
-    """Base of all messages. ``SPEC`` maps each field to its checker name."""
+    """Base of all messages; declare one with :func:`message`."""
 
     TYPE: ClassVar[str] = ""
-    SPEC: ClassVar[dict[str, str]] = {}
+    # (name, check, has a default) per field in wire order, derived from the annotations by @message
+    WIRE_FIELDS: ClassVar[tuple[tuple[str, Check, bool], ...]] = ()
 
     def to_wire(self) -> dict:
         d = {"v": SCHEMA_VERSION, "type": self.TYPE}
@@ -280,59 +322,90 @@ class Message:
     def encode(self) -> bytes:
         return encode(self)
 
+    def validate(self) -> None:
+        """Rules between fields; each field's own limits are in its annotation and were checked first."""
 
-@dataclass(frozen=True)
+
+MESSAGE_TYPES: dict[str, type[Message]] = {}
+M = TypeVar("M", bound=Message)
+
+
+def _chain(checks: tuple[Check, ...]) -> Check:
+    if len(checks) == 1:
+        return checks[0]
+
+    def check(name: str, v: Any) -> Any:
+        for c in checks:
+            v = c(name, v)
+        return v
+    return check
+
+
+@typing.dataclass_transform(frozen_default=True, field_specifiers=(field,))
+def message(type_name: str) -> Callable[[type[M]], type[M]]:
+    """Declare the message ``type_name``: a frozen dataclass whose every field has a wire type."""
+    def declare(cls: type[M]) -> type[M]:
+        cls = dataclass(frozen=True)(cls)
+        hints = typing.get_type_hints(cls, include_extras=True)
+        wire = []
+        for f in dataclasses.fields(cls):
+            checks = getattr(hints[f.name], "__metadata__", ())
+            if f.name in ("v", "type") or not checks or not all(callable(c) for c in checks):
+                # a field decode could not check would pass anything; the envelope names are taken
+                raise TypeError(f"{cls.__name__}.{f.name}: annotate it with a wire type (UInt, Str, Jpeg, ...)")
+            has_default = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+            wire.append((f.name, _chain(checks), has_default))
+        if type_name in MESSAGE_TYPES:
+            raise TypeError(f"message type {type_name!r} declared twice")
+        cls.TYPE = type_name
+        cls.WIRE_FIELDS = tuple(wire)
+        MESSAGE_TYPES[type_name] = cls
+        return cls
+    return declare
+
+
+@message("frame")
 class Frame(Message):
     """A camera frame on ``{p}/{robot}/frame`` (robot-local)."""
 
-    TYPE: ClassVar[str] = "frame"
-    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "stamp": "float", "jpeg": "jpeg",
-                                      "width": "int", "height": "int"}
-    robot: str
-    seq: int
-    stamp: float
-    jpeg: bytes
-    width: int
-    height: int
+    robot: RobotId
+    seq: UInt
+    stamp: Float
+    jpeg: Jpeg
+    width: UInt
+    height: UInt
 
 
-@dataclass(frozen=True)
+@message("scene")
 class Scene(Message):
     """A candidate scene on ``{p}/{robot}/scene/{seq}``: what the robot thinks a human should see."""
 
-    TYPE: ClassVar[str] = "scene"
-    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "stamp": "float", "score": "float",
-                                      "jpeg": "jpeg", "width": "int", "height": "int", "source": "str",
-                                      "memory_score": "float", "boxes": "boxes", "head_version": "int",
-                                      "frame_seq": "int"}
-    robot: str
-    seq: int                        # scene id: unique per robot, never reused (survives restarts)
-    stamp: float
-    score: float
-    jpeg: bytes
-    width: int
-    height: int
-    source: str = "memory"          # what made it interesting: memory | detector | memory+detector
-    memory_score: float = 0.0       # the visual memory's interestingness alone
-    boxes: list = field(default_factory=list)  # detector boxes [{box, label, score}] (detector issue)
-    head_version: int = 0           # detector head that produced the boxes
-    frame_seq: int = 0              # the camera frame it was taken from
+    robot: RobotId
+    seq: UInt                       # scene id: unique per robot, never reused (survives restarts)
+    stamp: Float
+    score: Float
+    jpeg: Jpeg
+    width: UInt
+    height: UInt
+    source: Str = "memory"          # what made it interesting: memory | detector | memory+detector
+    memory_score: Float = 0.0       # the visual memory's interestingness alone
+    boxes: Boxes = field(default_factory=list)  # detector boxes [{box, label, score}] (detector issue)
+    head_version: UInt = 0          # detector head that produced the boxes
+    frame_seq: UInt = 0             # the camera frame it was taken from
 
 
-@dataclass(frozen=True)
+@message("scene_ack")
 class SceneAck(Message):
     """``{p}/{robot}/scene-ack``: the base stored scene ``seq`` durably; the robot may drop it."""
 
-    TYPE: ClassVar[str] = "scene_ack"
-    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int"}
-    robot: str
-    seq: int
+    robot: RobotId
+    seq: UInt
 
 
 VERDICTS = ("uninteresting",)
 
 
-@dataclass(frozen=True)
+@message("feedback")
 class Feedback(Message):
     """``{p}/{robot}/feedback``: the operator's verdict on scene ``seq``. ``id`` makes it idempotent.
 
@@ -342,54 +415,40 @@ class Feedback(Message):
     for them (a robot whose state was lost jumps to it).
     """
 
-    TYPE: ClassVar[str] = "feedback"
-    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "verdict": "str", "id": "str",
-                                      "fseq": "int", "acked": "int", "epoch": "id"}
-    robot: str
-    seq: int
-    verdict: str
-    id: str
-    fseq: int
-    acked: int
-    epoch: str
+    robot: RobotId
+    seq: UInt
+    verdict: Annotated[Str, one_of(VERDICTS)]
+    id: Annotated[Str, non_empty]
+    fseq: Annotated[UInt, at_least(1)]
+    acked: UInt
+    epoch: Id
 
     def validate(self) -> None:
-        if self.verdict not in VERDICTS:
-            raise ProtocolError(f"verdict: {self.verdict!r} not one of {list(VERDICTS)}")
-        if not self.id:
-            raise ProtocolError("id: empty")
-        if self.fseq < 1:
-            raise ProtocolError("fseq: must be >= 1")
         if self.acked >= self.fseq:
             raise ProtocolError(f"acked: {self.acked} must be below fseq {self.fseq}")
 
 
-@dataclass(frozen=True)
+@message("feedback_ack")
 class FeedbackAck(Message):
     """``{p}/{robot}/feedback-ack``: every verdict up to ``fseq`` of log ``epoch`` is applied (cumulative)."""
 
-    TYPE: ClassVar[str] = "feedback_ack"
-    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "fseq": "int", "epoch": "id"}
-    robot: str
-    fseq: int
-    epoch: str
+    robot: RobotId
+    fseq: UInt
+    epoch: Id
 
 
-@dataclass(frozen=True)
+@message("status")
 class Status(Message):
     """``{p}/{robot}/status``: a service's periodic health: rates, queue sizes, counters."""
 
-    TYPE: ClassVar[str] = "status"
-    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "service": "id", "stamp": "float", "fps": "float",
-                                      "counters": "counters"}
-    robot: str
-    service: str
-    stamp: float
-    fps: float = 0.0
-    counters: dict = field(default_factory=dict)  # e.g. outbox_count, memory_size, bad_messages
+    robot: RobotId
+    service: Id
+    stamp: Float
+    fps: Float = 0.0
+    counters: Counters = field(default_factory=dict)  # e.g. outbox_count, memory_size, bad_messages
 
 
-@dataclass(frozen=True)
+@message("annotation")
 class Annotation(Message):
     """``{p}/base/annotation``: the operator's boxes on an interesting scene, for the trainer.
 
@@ -397,28 +456,23 @@ class Annotation(Message):
     inbox serves it); boxes are ``{box: [x1, y1, x2, y2] in image pixels, label, score}``.
     """
 
-    TYPE: ClassVar[str] = "annotation"
-    SPEC: ClassVar[dict[str, str]] = {"id": "str", "robot": "robot", "seq": "int", "image": "str",
-                                      "width": "int", "height": "int", "boxes": "boxes", "stamp": "float"}
-    id: str
-    robot: str
-    seq: int
-    image: str
-    width: int
-    height: int
-    boxes: list
-    stamp: float
+    id: Annotated[Str, non_empty]
+    robot: RobotId
+    seq: UInt
+    image: Str
+    width: UInt
+    height: UInt
+    boxes: Boxes
+    stamp: Float
 
     def validate(self) -> None:
-        if not self.id:
-            raise ProtocolError("id: empty")
         for i, b in enumerate(self.boxes):
             x1, y1, x2, y2 = b["box"]
             if x1 < 0 or y1 < 0 or x2 > self.width or y2 > self.height:
                 raise ProtocolError(f"boxes[{i}].box: {b['box']} is not inside the {self.width}x{self.height} image")
 
 
-@dataclass(frozen=True)
+@message("head")
 class HeadUpdate(Message):
     """``{p}/model/head``: the detector's last layer (cosine weights + box regression).
 
@@ -428,80 +482,78 @@ class HeadUpdate(Message):
     tensor bytes (:func:`shared.detection.headsync.head_checksum`).
     """
 
-    TYPE: ClassVar[str] = "head"
-    SPEC: ClassVar[dict[str, str]] = {"version": "int", "model_id": "id", "slot_names": "names", "scale": "float",
-                                      "tensors": "tensors", "checksum": "str", "stamp": "float", "iteration": "int"}
-    version: int
-    model_id: str
-    slot_names: list
-    scale: float
-    tensors: dict
-    checksum: str
-    stamp: float
-    iteration: int = 0
-
-    def validate(self) -> None:
-        if self.version < 1:
-            raise ProtocolError("version: must be >= 1")
-        if not self.slot_names or self.slot_names[0] != "__background__":
-            raise ProtocolError("slot_names: slot 0 must be '__background__'")
+    version: Annotated[UInt, at_least(1)]
+    model_id: Id
+    slot_names: Annotated[Names, _background_first]
+    scale: Float
+    tensors: Tensors
+    checksum: Str
+    stamp: Float
+    iteration: UInt = 0
 
 
-@dataclass(frozen=True)
+@message("detections")
 class Detections(Message):
     """``{p}/{robot}/detections``: the onboard detector's boxes on frame ``seq`` (frame pixels)."""
 
-    TYPE: ClassVar[str] = "detections"
-    SPEC: ClassVar[dict[str, str]] = {"robot": "robot", "seq": "int", "stamp": "float", "boxes": "boxes",
-                                      "head_version": "int", "model_id": "str", "width": "int", "height": "int",
-                                      "latency_s": "float", "informed": "names"}
-    robot: str
-    seq: int
-    stamp: float
-    boxes: list
-    head_version: int = 0
-    model_id: str = ""
-    width: int = 0
-    height: int = 0
-    latency_s: float = 0.0          # frame stamp -> detections published
-    informed: list = field(default_factory=list)  # human-informed (not base) classes of the head
+    robot: RobotId
+    seq: UInt
+    stamp: Float
+    boxes: Boxes
+    head_version: UInt = 0
+    model_id: Str = ""
+    width: UInt = 0
+    height: UInt = 0
+    latency_s: Float = 0.0          # frame stamp -> detections published
+    informed: Names = field(default_factory=list)  # human-informed (not base) classes of the head
 
 
-@dataclass(frozen=True)
+@message("trainer_status")
 class TrainerStatus(Message):
     """``{p}/base/trainer/status``: the trainer's progress for the UI."""
 
-    TYPE: ClassVar[str] = "trainer_status"
-    SPEC: ClassVar[dict[str, str]] = {"stamp": "float", "state": "str", "iteration": "int", "loss": "float",
-                                      "head_version": "int", "model_id": "str", "classes": "counters",
-                                      "pool_images": "int", "it_per_s": "float", "annotations": "int",
-                                      "bad_messages": "int"}
-    stamp: float
-    state: str                      # idle | imprinting | training
-    iteration: int = 0
-    loss: float = 0.0
-    head_version: int = 0
-    model_id: str = ""
-    classes: dict = field(default_factory=dict)  # class name -> shots (boxes) in the pool
-    pool_images: int = 0
-    it_per_s: float = 0.0
-    annotations: int = 0
-    bad_messages: int = 0           # annotations rejected (undecodable, or their image unreadable)
+    stamp: Float
+    state: Str                      # idle | imprinting | training
+    iteration: UInt = 0
+    loss: Float = 0.0
+    head_version: UInt = 0
+    model_id: Str = ""
+    classes: Counters = field(default_factory=dict)  # class name -> shots (boxes) in the pool
+    pool_images: UInt = 0
+    it_per_s: Float = 0.0
+    annotations: UInt = 0
+    bad_messages: UInt = 0          # annotations rejected (undecodable, or their image unreadable)
 
 
-MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Frame, Scene, SceneAck, Feedback, FeedbackAck, Status,
-                                                                Annotation, HeadUpdate, Detections, TrainerStatus)}
+@message("frame_score")
+class FrameScore(Message):
+    """``{p}/{robot}/score`` (robot-local): what the filter computed for one camera frame it scored.
+
+    ``count`` numbers the scored frames 1, 2, 3, ... since the filter started (its ``frames_scored``):
+    a gap in ``count`` is a lost message, a gap in ``seq`` without one a frame the filter skipped.
+    """
+
+    robot: RobotId
+    seq: UInt                       # the camera frame's seq
+    stamp: Float                    # when it was scored, Unix seconds
+    memory: Float                   # the visual memory's interestingness
+    fused: Float                    # max(memory, confidence of a human-informed class): what selection uses
+    count: UInt                     # this is the filter's count-th scored frame
 
 
 def encode(msg: Message) -> bytes:
     """Validate then pack: we never put on the wire what we would refuse to read."""
-    payload = msgpack.packb(msg.to_wire(), use_bin_type=True)
+    wire = {"v": SCHEMA_VERSION, "type": msg.TYPE}
+    wire.update((name, getattr(msg, name)) for name, _, _ in msg.WIRE_FIELDS)  # to_wire's deep copy packs the same
+    payload = msgpack.packb(wire, use_bin_type=True)
     decode(type(msg), payload)
     return payload
 
 
-def decode(cls: type[Message], payload: bytes | bytearray | memoryview) -> Message:
+def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
     """Unpack and validate ``payload`` as a ``cls`` message, or raise :class:`ProtocolError`."""
+    if MESSAGE_TYPES.get(cls.TYPE) is not cls:
+        raise TypeError(f"{cls.__name__} is not declared with @message")  # it would check no field
     payload = bytes(payload)
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
@@ -518,15 +570,11 @@ def decode(cls: type[Message], payload: bytes | bytearray | memoryview) -> Messa
     if data.get("type") != cls.TYPE:
         raise ProtocolError(f"type: expected {cls.TYPE!r}, got {data.get('type')!r}")
     kwargs = {}
-    defaults = {f.name for f in dataclasses.fields(cls)
-                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
-    for name, kind in cls.SPEC.items():
-        if name not in data:
-            if name in defaults:
-                continue
+    for name, check, has_default in cls.WIRE_FIELDS:
+        if name in data:
+            kwargs[name] = check(name, data[name])
+        elif not has_default:
             raise ProtocolError(f"{name}: required field missing")
-        kwargs[name] = _CHECKERS[kind](name, data[name])
     msg = cls(**kwargs)
-    if hasattr(msg, "validate"):
-        msg.validate()
+    msg.validate()
     return msg
