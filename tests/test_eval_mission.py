@@ -2,6 +2,7 @@
 one end-to-end ``--quick`` run of the real processes (slow)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -14,24 +15,53 @@ import pytest
 from eval.mission.operator import FewShotBudget, OperatorSim, verdict_body
 from eval.aucop import online_precision_curves
 from eval.mission.report import (analyse_run, bandwidth, dense_scores, detection_delays, markdown_tables,
-                                   summary_over_seeds,
-                                   mission_ground_truth, parse_scores_log, responsivity, write_report)
+                                   summary_over_seeds, messages,
+                                   mission_ground_truth, responsivity, score_coverage, write_report)
+from shared.wire.protocol import Detections, FrameScore
 from tests.procs import REPO
+
+
+def scores(rows):
+    """FrameScore messages from ``(frame seq, memory, fused, count)`` rows."""
+    return [FrameScore("r", seq, 100.0 + seq, m, f, n) for seq, m, f, n in rows]
+
+
+def detection(stamp, seq, head_version, boxes=(), informed=("starfish",)):
+    """A Detections message of ``(x1, y1, x2, y2, label)`` boxes."""
+    return Detections("r", seq, stamp, [{"box": list(map(float, b[:4])), "label": b[4], "score": 0.9} for b in boxes],
+                      head_version, "m", 320, 320, 0.1, list(informed))
 
 
 # ---------------------------------------------------------------------------------------------
 # Scores and ground truth
 # ---------------------------------------------------------------------------------------------
-def test_scores_log_parsing_ignores_a_torn_last_line():
-    rows = parse_scores_log("0 0.5 0.5\n1 0.25 0.75\n2 0.1")
-    assert rows == [(0, 0.5, 0.5), (1, 0.25, 0.75)]
-
-
 def test_dense_scores_carry_the_last_score_over_skipped_frames():
-    memory, fused, scored = dense_scores([(1, 0.4, 0.9), (4, 0.2, 0.3), (9, 1.0, 1.0)], 6)
+    rows = scores([(1, 0.4, 0.9, 1), (4, 0.2, 0.3, 2), (9, 1.0, 1.0, 3)])
+    memory, fused, scored = dense_scores(rows, 6)
     assert memory.tolist() == [0.0, 0.4, 0.4, 0.4, 0.2, 0.2]
     assert fused.tolist() == [0.0, 0.9, 0.9, 0.9, 0.3, 0.3]
     assert scored.tolist() == [False, True, False, False, True, False]
+    # record.json holds the messages' fields as maps: the same scores
+    as_json = json.loads(json.dumps([dataclasses.asdict(r) for r in rows]))
+    assert messages(FrameScore, as_json) == rows
+    assert [a.tolist() for a in dense_scores(as_json, 6)] == [memory.tolist(), fused.tolist(), scored.tolist()]
+
+
+def test_frames_without_a_score_are_counted_skipped_or_lost():
+    # counts 1..8 scored frames 0, 1, 3, 4, 5, 7, 8, 9 of a 10-frame mission; the messages of counts
+    # 3 (frame 3) and 6 (frame 7) were lost, frames 2 and 6 skipped; the filter's counter says 10
+    # (counts 9, 10: frames after the mission's end)
+    rows = scores([(0, .1, .1, 1), (1, .2, .2, 2), (4, .4, .4, 4), (5, .5, .5, 5), (8, .8, .8, 7), (9, .9, .9, 8)])
+    assert score_coverage(rows, 10, frames_scored=10) == {"scored": 6, "skipped": 2, "lost": 2}
+    assert score_coverage(rows, 10) == {"scored": 6, "skipped": 2, "lost": 2}
+    # frame 9's message lost too: only the filter's counter tells, and only one frame is left after 8
+    assert score_coverage(rows[:-1], 10, frames_scored=10) == {"scored": 5, "skipped": 2, "lost": 3}
+    assert score_coverage(rows[:-1], 10) == {"scored": 5, "skipped": 3, "lost": 2}
+    assert score_coverage([], 5, frames_scored=2) == {"scored": 0, "skipped": 3, "lost": 2}
+    # the report says it
+    run = {"name": "r", "frames": 10, "pass_len": 10, "ground_truth": [4], "scores": rows,
+           "counters": {"frames_scored": 10.0}}
+    assert analyse_run(run, random_draws=2)["score_coverage"] == {"scored": 6, "skipped": 2, "lost": 2}
 
 
 def test_mission_ground_truth_repeats_per_pass_and_stops_at_the_end():
@@ -97,12 +127,13 @@ def test_detection_delay_is_the_first_informed_detection_after_the_verdict():
         {"verdict": "interesting", "boxes": [{"box": [0, 0, 5, 5], "label": "puffin"}], "decided": 20.0,
          "scene_id": 3, "frame_seq": 9},
     ]
-    detections = [[9.0, 50, 0, ["starfish"]], [12.5, 60, 1, []], [13.0, 61, 1, ["starfish"]],
-                  [14.0, 62, 2, ["starfish"]]]
+    box = (0, 0, 30, 30, "starfish")
+    detections = [detection(9.0, 50, 0, [box]), detection(12.5, 60, 1, [box], informed=[]),
+                  detection(13.0, 61, 1, [box]), detection(14.0, 62, 2, [box])]
     rows = detection_delays(decisions, detections, ["starfish", "puffin"])
     assert [(r["class"], r["delay_s"], r["detected_frame"], r["head_version"]) for r in rows] == [
         ("starfish", 3.0, 61, 1), ("puffin", None, None, None)]
-    assert not rows[0]["judged"] and rows[0]["on_object_delay_s"] is None  # no boxes: not judged
+    assert not rows[0]["judged"] and rows[0]["on_object_delay_s"] is None  # no ground truth: not judged
 
 
 def test_a_detection_on_the_object_is_told_from_one_elsewhere():
@@ -110,10 +141,10 @@ def test_a_detection_on_the_object_is_told_from_one_elsewhere():
                   "decided": 10.0, "scene_id": 2, "frame_seq": 7}]
     truth = {"61": [[100, 100, 140, 150, "starfish"]], "62": [[100, 100, 140, 150, "starfish"]],
              "63": [[10, 10, 40, 40, "penguin"]]}
-    detections = [[11.0, 60, 1, ["starfish"], [[0, 0, 30, 30, "starfish"]]],        # no starfish on frame 60
-                  [12.0, 61, 1, ["starfish"], [[0, 0, 30, 30, "starfish"]]],        # a starfish, elsewhere
-                  [13.0, 62, 1, ["starfish"], [[102, 98, 141, 150, "starfish"]]],   # on it
-                  [14.0, 63, 1, ["starfish"], [[10, 10, 40, 40, "starfish"]]]]      # on a penguin
+    detections = [detection(11.0, 60, 1, [(0, 0, 30, 30, "starfish")]),         # no starfish on frame 60
+                  detection(12.0, 61, 1, [(0, 0, 30, 30, "starfish")]),         # a starfish, elsewhere
+                  detection(13.0, 62, 1, [(102, 98, 141, 150, "starfish")]),    # on it
+                  detection(14.0, 63, 1, [(10, 10, 40, 40, "starfish")])]       # on a penguin
     (row,) = detection_delays(decisions, detections, ["starfish"], truth)
     assert (row["delay_s"], row["detected_frame"]) == (1.0, 60)
     assert row["judged"] and (row["on_object_delay_s"], row["on_object_frame"]) == (3.0, 62)
@@ -170,12 +201,15 @@ def test_operator_loop_judges_the_head_of_the_queue_after_its_delay():
 def test_report_of_a_synthetic_run_writes_tables_plots_and_summary(tmp_path):
     gt, memory, fused = _synthetic_mission(n=200)
     run = {"name": "clean-k1-s0", "params": {"seed": 0, "k": 1}, "frames": 200, "pass_len": 100,
-           "ground_truth": gt, "scores_log": [(i, memory[i], fused[i]) for i in range(200) if i % 7],
+           "ground_truth": gt,
+           # every 7th frame skipped; the message of the 51st scored frame lost
+           "scores": scores((i, memory[i], fused[i], n + 1 + (n >= 50))
+                            for n, i in enumerate(i for i in range(200) if i % 7)),
            "counters": {"frames_scored": 172, "selected": 20, "sent": 21, "resent": 1}, "frame_bytes": 4_000_000,
            "scenes_stored": 20, "scene_bytes": 400_000, "link": {"bytes_delivered": 600_000},
            "decisions": [{"scene_id": 1, "frame_seq": gt[0], "verdict": "interesting", "decided": 3.0,
                           "boxes": [{"box": [0, 0, 4, 4], "label": "starfish"}], "truth_classes": ["starfish"]}],
-           "detections": [[5.5, gt[0] + 3, 1, ["starfish"]]], "novel_classes": ["starfish"],
+           "detections": [detection(5.5, gt[0] + 3, 1, [(0, 0, 4, 4, "starfish")])], "novel_classes": ["starfish"],
            "ap": [{"t": 0.0, "version": 0, "AP": 0.0, "AP50": 0.0, "per_class": {"starfish": {"AP": 0.0, "AP50": 0.0}}},
                   {"t": 4.0, "version": 1, "AP": 12.0, "AP50": 30.0, "per_class": {"starfish": {"AP": 12.0, "AP50": 30.0}}}],
            "notes": []}
@@ -184,6 +218,7 @@ def test_report_of_a_synthetic_run_writes_tables_plots_and_summary(tmp_path):
     assert res["scored_fraction"] == pytest.approx(sum(1 for i in range(200) if i % 7) / 200)
     assert res["delays"][0]["delay_s"] == pytest.approx(2.5)
     assert res["verdicts"] == {"interesting": 1, "uninteresting": 0, "boxes": 1, "correct": 1}
+    assert res["score_coverage"] == {"scored": 171, "skipped": 28, "lost": 1}
     tables = markdown_tables([res])
     assert "memory + detector" in tables["responsivity"] and "random" in tables["responsivity"]
     assert "| 0.100 |" in tables["bandwidth"]
@@ -192,6 +227,8 @@ def test_report_of_a_synthetic_run_writes_tables_plots_and_summary(tmp_path):
                  "aucop_clean-k1-s0.png", "scores_clean-k1-s0.png", "ap_over_time.png"):
         assert (tmp_path / name).stat().st_size > 0, name
     assert (tmp_path / "aucop_clean-k1-s0.png").read_bytes()[:4] == b"\x89PNG"
+    assert ("86% of frames scored by the filter; frames without a score: 28 skipped by the filter under load, "
+            "1 whose score message was lost (both take") in (tmp_path / "summary.md").read_text()
     saved = json.loads((tmp_path / "tables.json").read_text())
     assert saved[0]["responsivity"]["whole"]["aucop"]["fused"]["1"] == pytest.approx(
         out["results"][0]["responsivity"]["whole"]["aucop"]["fused"]["1"])

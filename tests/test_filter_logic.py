@@ -68,8 +68,12 @@ def test_repetition_lowers_interest(backbone, tmp_path):
     f = make_filter(backbone, tmp_path, "c")
     scores = []
     for i in range(6):
-        f.on_frame("k", frame(i, jpeg))
+        f.on_frame("k", frame(i + 10, jpeg))
         scores.append(f.last_score)
+        # what it publishes on {prefix}/r1/score: one FrameScore per scored frame, taken once
+        msg = f.frame_score()
+        assert (msg.robot, msg.seq, msg.memory, msg.fused, msg.count) == ("r1", i + 10, f.last_score, f.last_score, i + 1)
+        assert f.frame_score() is None
     assert all(b <= a + 1e-6 for a, b in zip(scores, scores[1:])), scores
     assert scores[-1] < scores[0]
 
@@ -81,6 +85,7 @@ def test_feedback_for_unknown_or_other_robot_is_ignored(backbone, tmp_path):
     assert not f.on_feedback("k", Feedback("r2", 0, "uninteresting", "y", 2, 0, "e").encode())     # not ours
     assert not f.ack_due and f.counters()["feedback_fseq"] == 1
     assert f.on_frame("k", frame(0, b"\xff\xd8garbage")) is None
+    assert f.frame_score() is None                                     # not scored: no score to publish
     for bad in (b"", b"\xc1", Feedback("r1", 1, "uninteresting", "z", 2, 0, "e").encode()[:-3],
                 FeedbackAck("r1", 1, "e").encode()):                   # garbage, truncated, wrong type
         assert not f.on_feedback("k", bad)

@@ -12,7 +12,8 @@ import pytest
 
 from shared.wire.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
-from shared.wire.protocol import Detections, Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, Status, decode
+from shared.wire.protocol import (Detections, Feedback, FeedbackAck, FrameScore, Keys, ProtocolError, Scene, SceneAck,
+                                  Status, decode)
 from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -25,7 +26,7 @@ def router():
     port = free_port()
     cfg = load_config(env={})
     endpoint = f"tcp/127.0.0.1:{port}"
-    session = open_session(cfg["zenoh"], mode="router", listen=[endpoint], connect=[])
+    session = open_session(cfg.zenoh, mode="router", listen=[endpoint], connect=[])
     yield endpoint
     session.close()
 
@@ -48,7 +49,7 @@ class ProbeBase:
     """A stand-in for the base station: receives scenes, acks them (or not), reads status."""
 
     def __init__(self, endpoint: str, ack: bool = True, present: bool = True):
-        self.session = open_session(load_config(env={})["zenoh"], connect=[endpoint])
+        self.session = open_session(load_config(env={}).zenoh, connect=[endpoint])
         # the filter sends only while the base inbox's liveliness token is on the bus
         self.token = self.session.liveliness().declare_token(KEYS.alive("base", "inbox")) if present else None
         self.scenes, self.status = Mailbox(), Mailbox()
@@ -102,6 +103,9 @@ FAST_RESEND = {"AIRINT__OUTBOX__RESEND_TIMEOUT_S": "1.0", "AIRINT__RUNTIME__STAT
 
 def test_camera_filter_base_with_acks(router, frames_dir, tmp_path):
     base = ProbeBase(router)
+    recorded = Mailbox()  # what `airint eval mission` records on the robot router: the filter's scores
+    score_sub = subscribe(base.session, KEYS.score(ROBOT), recorded)
+    scores: list[FrameScore] = []
     filt = Service("filter", filter_args(router, tmp_path / "state"), FAST_RESEND)
     try:
         assert filt.wait_for_output("scoring frames", 60), filt.output
@@ -118,7 +122,16 @@ def test_camera_filter_base_with_acks(router, frames_dir, tmp_path):
         assert img.shape == (scene.height, scene.width, 3) == (320, 320, 3)
         assert all(0.0 <= s.score <= 2.0 and s.source == "memory" for s in base.received)
         assert "[filter]" in filt.output                       # log lines carry the service name
+        # one FrameScore per scored frame, in frame order, numbered 1, 2, ... (none lost on loopback)
+        assert wait_until(lambda: (scores.extend(decode(FrameScore, p) for _, p in recorded.drain()),
+                                   len(scores) >= base.filter_counter("frames_scored"))[1], 10), (scores, base.latest_status)
+        assert [s.count for s in scores] == list(range(1, int(base.filter_counter("frames_scored")) + 1))
+        assert [s.seq for s in scores] == sorted({s.seq for s in scores}) and scores[-1].seq <= 11
+        assert all(s.robot == ROBOT and s.fused == s.memory for s in scores)   # no detector: nothing fused
+        by_frame = {s.seq: s for s in scores}
+        assert all(by_frame[sc.frame_seq].fused == pytest.approx(sc.score) for sc in base.received)  # what it sent
     finally:
+        score_sub.undeclare()
         filt.stop()
         base.close()
     assert filt.proc.returncode == 0

@@ -8,14 +8,19 @@ Recorded per run (a JSON-ready dict):
 
 * ``frames`` (mission length in camera frames), ``pass_len`` (frames of one pass of the replay),
   ``ground_truth`` (interesting frame indices over the whole mission);
-* ``scores_log``: the filter's ``[frame_seq, memory_score, fused_score]`` rows (frames it skipped
-  are missing; they take the previous frame's score, see :func:`dense_scores`);
+* ``scores``: the filter's :class:`~shared.wire.protocol.FrameScore` messages (``seq``, ``memory``,
+  ``fused``, ``count``), one per frame it scored, as the run recorded them off the bus (frames it
+  skipped have none, and a lost message leaves a gap in ``count``; both take the previous frame's
+  score, see :func:`dense_scores`, and :func:`score_coverage` counts them);
 * ``counters`` (the filter's Status counters at the end), ``frame_bytes`` (JPEG bytes of every
   camera frame), ``scene_bytes``/``scenes_stored`` (what the base stored), ``link`` (the link
   emulator's byte counters, if there was one);
-* ``decisions`` (the simulated operator's), ``detections`` (robot-side: ``[stamp, frame_seq,
-  head_version, [informed labels]]``), ``ap`` (novel-class AP per head version: ``{t, version, AP,
-  AP50, per_class}``), ``t0`` (unix time the camera started).
+* ``decisions`` (the simulated operator's), ``detections`` (robot-side: the detector's
+  :class:`~shared.wire.protocol.Detections` messages), ``ap`` (novel-class AP per head version:
+  ``{t, version, AP, AP50, per_class}``), ``t0`` (unix time the camera started).
+
+``scores`` and ``detections`` hold the messages themselves, or (in ``record.json``) their fields
+as maps; :func:`messages` turns either into messages.
 """
 from __future__ import annotations
 
@@ -28,41 +33,33 @@ import numpy as np
 
 from eval.aucop import DEFAULT_DELTAS, delta_key, online_precision_curves
 from shared.detection.boxes import on_instance
+from shared.wire.protocol import Detections, FrameScore, Message
 
-__all__ = ["parse_scores_log", "dense_scores", "mission_ground_truth", "responsivity", "random_baseline",
+__all__ = ["messages", "dense_scores", "score_coverage", "mission_ground_truth", "responsivity", "random_baseline",
            "bandwidth", "detection_delays", "analyse_run", "markdown_tables", "write_report"]
+
+
+def messages(cls: type[Message], rows: Iterable) -> list:
+    """A record's ``cls`` messages: the messages themselves, or their fields as maps (``record.json``)."""
+    return [r if isinstance(r, cls) else cls(**r) for r in rows]
 
 
 # ---------------------------------------------------------------------------------------------
 # Scores
 # ---------------------------------------------------------------------------------------------
-def parse_scores_log(text: str) -> list[tuple[int, float, float]]:
-    """``frame_seq memory_score fused_score`` lines -> rows (a torn last line is ignored)."""
-    rows = []
-    for line in text.splitlines():
-        parts = line.split()
-        if len(parts) != 3:
-            continue
-        try:
-            rows.append((int(parts[0]), float(parts[1]), float(parts[2])))
-        except ValueError:
-            continue
-    return rows
+def dense_scores(scores: Iterable[FrameScore | Mapping], frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-frame ``(memory, fused, scored)`` arrays of length ``frames`` from the filter's scores.
 
-
-def dense_scores(rows: Iterable[Sequence[float]], frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-frame ``(memory, fused, scored)`` arrays of length ``frames`` from log rows.
-
-    The filter takes the latest frame only, so under load it skips some; a skipped frame takes the
-    score of the last scored frame before it (what the robot believed at that moment), frames
-    before the first scored one score 0. ``scored`` marks the frames that were really scored.
-    Rows outside ``[0, frames)`` are ignored; a repeated frame keeps its last row.
+    The filter takes the latest frame only, so under load it skips some; a skipped frame (or one
+    whose score message was lost) takes the score of the last scored frame before it (what the
+    robot believed at that moment), frames before the first scored one score 0. ``scored`` marks
+    the frames that have a score. Scores outside ``[0, frames)`` are ignored; a repeated frame
+    keeps its last score.
     """
     memory, fused = np.full(frames, np.nan), np.full(frames, np.nan)
-    for seq, m, f in rows:
-        seq = int(seq)
-        if 0 <= seq < frames:
-            memory[seq], fused[seq] = m, f
+    for s in messages(FrameScore, scores):
+        if 0 <= s.seq < frames:
+            memory[s.seq], fused[s.seq] = s.memory, s.fused
     scored = ~np.isnan(memory)
     for arr in (memory, fused):
         last = 0.0
@@ -72,6 +69,28 @@ def dense_scores(rows: Iterable[Sequence[float]], frames: int) -> tuple[np.ndarr
             else:
                 last = arr[i]
     return memory, fused, scored
+
+
+def score_coverage(scores: Iterable[FrameScore | Mapping], frames: int, frames_scored: int = 0) -> dict:
+    """How many of the mission's ``frames`` have no score, and why: ``{"scored", "skipped", "lost"}``.
+
+    ``lost``: frames the filter scored whose message never reached the recorder (a gap in
+    ``count``, or ``frames_scored``, the filter's last reported counter, above the last count
+    received); ``skipped``: frames the filter never scored (under load it takes the latest frame
+    only). The filter scores frames in camera order, so the messages lost between two received ones
+    were for the frames between theirs; where that reaches past the mission's last frame, at most
+    the frames left before the end count.
+    """
+    rows = messages(FrameScore, scores)
+    seq_of = {s.count: s.seq for s in rows}
+    total = max([int(frames_scored), *seq_of])
+    lost, last_n, last_seq = 0, 0, -1
+    for n, seq in [*sorted(seq_of.items()), (total + 1, None)]:
+        lost += min(n - last_n - 1, max(0, frames - 1 - last_seq))
+        last_n, last_seq = n, seq
+    scored = len({s.seq for s in rows if 0 <= s.seq < frames})
+    lost = min(lost, frames - scored)
+    return {"scored": scored, "skipped": frames - scored - lost, "lost": lost}
 
 
 def mission_ground_truth(single_pass: Sequence[int], pass_len: int, frames: int) -> list[int]:
@@ -144,40 +163,45 @@ def bandwidth(frames: int, frame_bytes: int, counters: Mapping, scenes_stored: i
 # ---------------------------------------------------------------------------------------------
 # Detector: annotation -> first robot-side detection
 # ---------------------------------------------------------------------------------------------
-def detection_delays(decisions: Sequence[Mapping], detections: Sequence[Sequence], novel: Iterable[str],
+def detection_delays(decisions: Sequence[Mapping], detections: Iterable[Detections | Mapping], novel: Iterable[str],
                      frame_truth: Mapping[str, Sequence] | None = None) -> list[dict]:
     """For every annotated box class of ``novel`` (each annotation that carried it), the first
-    robot-side detection of that class after the verdict was stored (``delay_s``; None if none),
-    and the first whose box lies on an instance of it (IoU >= 0.5 with a ground-truth box of that
-    frame: ``on_object_delay_s``; None if none, or if the record has no boxes).
+    robot-side detection of that class by a human-informed head after the verdict was stored
+    (``delay_s``; None if none), and the first whose box lies on an instance of it (IoU >= 0.5 with
+    a ground-truth box of that frame: ``on_object_delay_s``; None if none, or without
+    ``frame_truth``).
 
-    ``detections`` rows: ``[stamp, frame_seq, head_version, [informed labels], [[x1, y1, x2, y2,
-    label], ...]]`` (older records lack the boxes); ``frame_truth``: ``{"frame_seq": [[x1, y1, x2,
-    y2, class], ...]}``.
+    ``detections``: the detector's messages (the detector's ``stamp``, the frame's ``seq``,
+    ``head_version``; only boxes of its ``informed`` classes count); ``frame_truth``:
+    ``{"frame_seq": [[x1, y1, x2, y2, class], ...]}``.
     """
     novel = set(novel)
-    dets = sorted(detections, key=lambda d: d[0])
-    judged = frame_truth is not None and all(len(x) > 4 for x in dets)
+    dets = sorted(messages(Detections, detections), key=lambda x: x.stamp)
+    judged = frame_truth is not None
 
-    def on_object(x, label) -> bool:
-        gt = [g[:4] for g in frame_truth.get(str(x[1]), []) if g[4] == label]
-        return any(b[4] == label and on_instance(b[:4], gt) for b in x[4])
+    def informed(x: Detections, label: str) -> list:
+        return [b for b in x.boxes if b["label"] == label and label in x.informed]
+
+    def on_object(x: Detections, label: str) -> bool:
+        gt = [g[:4] for g in frame_truth.get(str(x.seq), []) if g[4] == label]
+        return any(on_instance(b["box"], gt) for b in informed(x, label))
 
     rows = []
     for d in decisions:
         if d.get("verdict") != "interesting":
             continue
         for label in sorted({b["label"] for b in d.get("boxes", [])} & novel):
-            after = [x for x in dets if x[0] > d["decided"] and label in x[3]]
+            after = [x for x in dets if x.stamp > d["decided"] and informed(x, label)]
             hit = after[0] if after else None
             right = next((x for x in after if on_object(x, label)), None) if judged else None
             rows.append({"class": label, "scene_id": d["scene_id"], "frame_seq": d["frame_seq"],
-                         "annotated_at": d["decided"], "detected_at": hit[0] if hit else None,
-                         "delay_s": (hit[0] - d["decided"]) if hit else None,
-                         "detected_frame": hit[1] if hit else None, "head_version": hit[2] if hit else None,
+                         "annotated_at": d["decided"], "detected_at": hit.stamp if hit else None,
+                         "delay_s": (hit.stamp - d["decided"]) if hit else None,
+                         "detected_frame": hit.seq if hit else None,
+                         "head_version": hit.head_version if hit else None,
                          "judged": judged,
-                         "on_object_delay_s": (right[0] - d["decided"]) if right else None,
-                         "on_object_frame": right[1] if right else None,
+                         "on_object_delay_s": (right.stamp - d["decided"]) if right else None,
+                         "on_object_frame": right.seq if right else None,
                          "detections_after": len(after),
                          "on_object_after": sum(on_object(x, label) for x in after) if judged else None})
     return rows
@@ -189,7 +213,7 @@ def detection_delays(decisions: Sequence[Mapping], detections: Sequence[Sequence
 def analyse_run(run: Mapping, deltas: Sequence[float] = DEFAULT_DELTAS, random_draws: int = 20) -> dict:
     """Tables of one recorded run (see the module docstring for the record's fields)."""
     frames, pass_len = int(run["frames"]), int(run["pass_len"])
-    memory, fused, scored = dense_scores(run["scores_log"], frames)
+    memory, fused, scored = dense_scores(run["scores"], frames)
     gt = [g for g in run["ground_truth"] if g < frames]
     seed = int(run.get("params", {}).get("seed", 0))
     resp = {"whole": responsivity(gt, {"memory": memory, "fused": fused}, deltas, random_draws, seed)}
@@ -208,6 +232,7 @@ def analyse_run(run: Mapping, deltas: Sequence[float] = DEFAULT_DELTAS, random_d
     novel = run.get("novel_classes", [])
     return {"name": run["name"], "params": dict(run.get("params", {})),
             "scored_fraction": float(scored.mean()) if frames else 0.0,
+            "score_coverage": score_coverage(run["scores"], frames, run.get("counters", {}).get("frames_scored", 0)),
             "responsivity": resp,
             "bandwidth": bandwidth(frames, run.get("frame_bytes", 0), run.get("counters", {}),
                                    run.get("scenes_stored", 0), run.get("scene_bytes", 0), run.get("link")),
@@ -332,7 +357,7 @@ def plot_scores(run: Mapping, path: Path) -> Path:
     """Memory and fused score over the mission, ground-truth frames shaded, the operator's verdicts marked."""
     plt = _plt()
     frames = int(run["frames"])
-    memory, fused, _ = dense_scores(run["scores_log"], frames)
+    memory, fused, _ = dense_scores(run["scores"], frames)
     fig, ax = plt.subplots(figsize=(10, 3))
     for g in run["ground_truth"]:
         if g < frames:
@@ -414,6 +439,12 @@ def summary_over_seeds(results: Sequence[Mapping], deltas: Sequence[float] = DEF
     return "\n".join(lines)
 
 
+def _unscored(c: Mapping) -> str:
+    """The frames without a score, in words (both kinds take the previous frame's score)."""
+    return (f"frames without a score: {c['skipped']} skipped by the filter under load, {c['lost']} whose score "
+            f"message was lost (both take the previous frame's score)")
+
+
 def write_report(out: str | Path, runs: Sequence[Mapping], deltas: Sequence[float] = DEFAULT_DELTAS,
                  header: str = "") -> dict:
     """Analyse every run and write ``tables.json``, ``*.md`` tables, PNGs and ``summary.md`` into ``out``."""
@@ -437,7 +468,8 @@ def write_report(out: str | Path, runs: Sequence[Mapping], deltas: Sequence[floa
                "AUC-OP of the whole mission and of its last pass (which revisits every scene) and the bandwidth "
                "ratios, per setting; the tables below give every run.\n", tables["over_seeds"] + "\n",
                "## Online responsivity: AUC-OP (Table III)\n",
-               "Per-frame scores of the live filter (its `filter.scores_log`): *memory only* is the visual "
+               "Per-frame scores of the live filter (its `score` messages, recorded on the robot's router): "
+               "*memory only* is the visual "
                "memory's score (with the operator's N feedback written in), *memory + detector* is the fused "
                "score max(memory, confidence of a human-informed class). A random score is shown beside them: "
                "this metric is generous to noisy scores (docs/design.md).\n", tables["responsivity"] + "\n",
@@ -447,7 +479,7 @@ def write_report(out: str | Path, runs: Sequence[Mapping], deltas: Sequence[floa
                "## Operator\n",
                "\n".join(f"- {r['name']}: {r['verdicts']['interesting']} I ({r['verdicts']['boxes']} boxes), "
                          f"{r['verdicts']['uninteresting']} N; {r['scored_fraction']:.0%} of frames scored by the "
-                         f"filter (the rest skipped under load, scored as the previous frame)" for r in results) + "\n",
+                         f"filter; {_unscored(r['score_coverage'])}" for r in results) + "\n",
                "## Notes\n" if notes else "", "\n".join(f"- {n}" for n in notes) + ("\n" if notes else ""),
                "## Plots\n", "\n".join(f"- ![{p}]({p})" for p in plots) + "\n"]
     (out / "summary.md").write_text("\n".join(s for s in summary if s))

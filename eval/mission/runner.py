@@ -6,19 +6,22 @@ For every combination of link profile x k x seed, one *run*:
 2. the real services as child processes: robot router, link emulator (``airint link relay``) and
    base router (or one ``airint router`` with ``--link none``), ``base inbox``, ``ui``,
    ``base trainer``, ``robot filter``, ``robot detector`` (trainer and detector only if the base
-   checkpoint exists), each logging to ``logs/NAME.log``; bounded waits for each to come up;
+   checkpoint exists), each logging to ``logs/NAME.log``, run by ``airint run``'s
+   :class:`~services.launcher.Supervisor`; bounded waits for each to come up;
 3. a *monitor* (a zenoh client on the robot router, in this process) records every camera frame
-   (seq, JPEG bytes), every detection, the robot's status counters and every head the robot gets;
+   (seq, JPEG bytes), every score the filter publishes, every detection, the robot's status
+   counters and every head the robot gets;
 4. a *simulated operator* (``eval/mission/operator.py``) judges the UI's queue over REST from the
    replay's ground truth (N / I with at most k boxes per class) after a human-like delay;
 5. the camera plays the replay ``--passes`` times (the second pass revisits every scene: there the
    memory alone has learnt them, the detector knows the operator's classes), then the outbox
    drains and the operator empties the queue (bounded), and every process is stopped — always, in
-   ``finally``, SIGTERM then SIGKILL.
+   ``finally``: SIGINT, then SIGTERM and SIGKILL.
 
-Per-frame scores come from the live filter itself (``filter.scores_log``: ``frame_seq
-memory_score fused_score``), so AUC-OP measures what the robot really computed, with the
-operator's feedback and the heads as they arrived. After the runs the held-out AP of every head
+Per-frame scores come from the live filter itself (its ``FrameScore`` messages on
+``{prefix}/{robot}/score``, recorded on the robot router so they never cross the link), so AUC-OP
+measures what the robot really computed, with the operator's feedback and the heads as they
+arrived. After the runs the held-out AP of every head
 version is computed offline (the recorded heads applied to the base checkpoint, pycocotools on
 valid/test images the mission did not show). ``eval/mission/report.py`` writes the tables,
 plots and ``summary.md``.
@@ -26,20 +29,23 @@ plots and ``summary.md``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
 import random
 import signal
-import subprocess
 import sys
 import threading
 import time
 import urllib.request
-from collections import deque
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from shared.paths import REPO_ROOT, aquarium_dir
+from shared.paths import REPO_ROOT, aquarium_dir, base_checkpoint
+
+if TYPE_CHECKING:  # the parser imports this module for its options: zenoh and torch only when it runs
+    from services.launcher import Supervisor
 
 log = logging.getLogger("eval_mission")
 
@@ -51,68 +57,6 @@ PROFILES = {
     "none": {},  # no emulator: every service on one router
 }
 QUICK = {"max_images": 30, "fps": 6.0, "passes": 2, "operator_delay": 1.0, "eval_images": 30}
-
-
-# ---------------------------------------------------------------------------------------------
-# Processes
-# ---------------------------------------------------------------------------------------------
-class Processes:
-    """Child processes (``python -m cli ...``), each logging to a file; :meth:`stop_all` ends them."""
-
-    def __init__(self, config: Path, logs: Path):
-        self.config, self.logs = config, logs
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.stopped: set[str] = set()  # stopped on purpose: not a failure
-        logs.mkdir(parents=True, exist_ok=True)
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        argv = [sys.executable, "-m", "cli", "--config", str(self.config), *args]
-        with open(self.logs / f"{name}.log", "ab") as out:
-            p = subprocess.Popen(argv, cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with_parent)
-        self.procs[name] = p
-        return p
-
-    def dead(self) -> list[tuple[str, int]]:
-        return [(n, p.returncode) for n, p in self.procs.items() if p.poll() is not None and n not in self.stopped]
-
-    def stop(self, name: str, grace: float = 10.0) -> None:
-        p = self.procs.get(name)
-        self.stopped.add(name)
-        if p is None or p.poll() is not None:
-            return
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(grace)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-    def stop_all(self, grace: float = 10.0) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        end = time.monotonic() + grace
-        for p in reversed(list(self.procs.values())):
-            try:
-                p.wait(max(0.1, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-
-    def tail(self, name: str, n: int = 15) -> str:
-        try:
-            return "".join((self.logs / f"{name}.log").read_text(errors="replace").splitlines(True)[-n:])
-        except OSError:
-            return ""
-
-
-def _die_with_parent() -> None:
-    """In the child (Linux): SIGTERM when this process dies, even by SIGKILL, so no service outlives it."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def free_port() -> int:
@@ -133,47 +77,51 @@ def write_config(path: Path, sections: dict[str, dict]) -> Path:
     return path
 
 
+def _jsonable(o):
+    """``json.dumps`` default for a record: messages as their fields, numpy numbers as floats."""
+    return dataclasses.asdict(o) if dataclasses.is_dataclass(o) else float(o)
+
+
 # ---------------------------------------------------------------------------------------------
 # The monitor: what the robot side sees, recorded from a zenoh client on the robot router
 # ---------------------------------------------------------------------------------------------
 class Monitor:
     def __init__(self, cfg, robot_endpoint: str, robot: str):
-        from shared.wire.bus import open_session
+        from shared.wire.bus import Mailbox, open_session
         from shared.wire.protocol import Keys
 
-        self.keys, self.robot = Keys(cfg["bus"]["prefix"]), robot
+        self.keys, self.robot = Keys(cfg.bus.prefix), robot
         self.frames: dict[int, tuple[float, int]] = {}  # seq -> (time, jpeg bytes)
-        self.detections: list[list] = []  # [stamp, frame_seq, head_version, [informed labels], [[x1, y1, x2, y2, label]]]
+        self.scores: list = []                           # the filter's FrameScore messages
+        self.detections: list = []                       # the detector's Detections messages
         self.status: dict[str, dict] = {}                # service -> {"stamp", "counters", "seen"}
         self.trainer: dict | None = None
         self.heads: list[tuple[float, bytes]] = []       # (time received, HeadUpdate payload)
-        self._raw: deque = deque()
-        self.session = open_session(cfg["zenoh"], connect=[robot_endpoint])
+        # (kind, (time received, payload)); bounded: a full one refuses and counts (``overflowed``)
+        self.inbox = Mailbox(10_000)
+        self.session = open_session(cfg.zenoh, connect=[robot_endpoint])
         k = self.keys
         self.subs = [self.session.declare_subscriber(key, self._on(kind)) for kind, key in
-                     (("frame", k.frame(robot)), ("det", k.detections(robot)), ("status", k.status(robot)),
-                      ("head", k.head()), ("trainer", k.trainer_status()))]
+                     (("frame", k.frame(robot)), ("score", k.score(robot)), ("det", k.detections(robot)),
+                      ("status", k.status(robot)), ("head", k.head()), ("trainer", k.trainer_status()))]
 
     def _on(self, kind: str):
         def cb(sample) -> None:  # copy and return (decoding happens in poll())
-            self._raw.append((kind, time.time(), sample.payload.to_bytes()))
+            self.inbox.offer(kind, (time.time(), sample.payload.to_bytes()))
         return cb
 
     def poll(self) -> None:
-        from shared.wire.protocol import Detections, Frame, ProtocolError, Status, TrainerStatus, decode
+        from shared.wire.protocol import Detections, Frame, FrameScore, ProtocolError, Status, TrainerStatus, decode
 
-        while self._raw:
-            kind, t, payload = self._raw.popleft()
+        for kind, (t, payload) in self.inbox.drain():
             try:
                 if kind == "frame":
                     f = decode(Frame, payload)
                     self.frames.setdefault(f.seq, (t, len(f.jpeg)))
+                elif kind == "score":
+                    self.scores.append(decode(FrameScore, payload))
                 elif kind == "det":
-                    d = decode(Detections, payload)
-                    informed = [b for b in d.boxes if b["label"] in d.informed]
-                    labels = sorted({b["label"] for b in informed})
-                    self.detections.append([d.stamp, d.seq, d.head_version, labels,
-                                            [[*map(float, b["box"]), b["label"]] for b in informed]])
+                    self.detections.append(decode(Detections, payload))
                 elif kind == "status":
                     s = decode(Status, payload)
                     self.status[s.service] = {"stamp": s.stamp, "counters": dict(s.counters), "seen": t}
@@ -198,7 +146,7 @@ def _http_json(url: str, timeout: float = 2.0):
         return json.loads(r.read())
 
 
-def _wait(pred, timeout: float, procs: Processes, what: str, period: float = 0.25) -> None:
+def _wait(pred, timeout: float, procs: Supervisor, what: str, period: float = 0.25) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if pred():
@@ -220,6 +168,7 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
 
     from shared.data.replay import replay_from_config
     from eval.mission.operator import OperatorSim, UiClient, replay_truth
+    from services.launcher import Supervisor, cli_command
     from shared.config import load_config
 
     if run_dir.exists():
@@ -237,7 +186,6 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
         "camera": {"fps": opts["fps"], "loop": True},
         "replay": {"dataset": opts["dataset"], "seed": seed, "max_images": opts["max_images"]},
         "memory": {"seed": seed},
-        "filter": {"scores_log": str(run_dir.resolve() / "scores.log")},
         "base": {"data_dir": str(base_dir)},
         "ui": {"port": ports["ui"]},
         "trainer": {"image_root": str(base_dir)},
@@ -248,7 +196,7 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
     if opts.get("ratio") is not None:
         sections["trainer"]["ratio"] = float(opts["ratio"])
     if opts.get("target_ratio") is not None:
-        sections["filter"]["target_ratio"] = float(opts["target_ratio"])
+        sections["filter"] = {"target_ratio": float(opts["target_ratio"])}
     if opts.get("checkpoint"):
         sections["detector"] = {"checkpoint": opts["checkpoint"]}
         sections["trainer"]["checkpoint"] = opts["checkpoint"]
@@ -263,7 +211,11 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
     if not opts["detector"]:
         notes.append(f"memory only: {opts['why_no_detector']}")
 
-    procs = Processes(config, run_dir / "logs")
+    procs = Supervisor(run_dir / "logs", env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}, cwd=REPO_ROOT)
+
+    def start(name: str, *args: str) -> None:
+        procs.start(name, cli_command(config, *args))
+
     monitor = operator = None
     stop_operator = threading.Event()
     op_thread = None
@@ -273,20 +225,20 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
         t_start = time.monotonic()
         base_connect = [base_ep] if use_link else [robot_ep]
         if use_link:
-            procs.start("base-router", "link", "router", "--side", "base")
-            procs.start("link", "link", "relay")
-            procs.start("robot-router", "link", "router", "--side", "robot")
+            start("base-router", "link", "router", "--side", "base")
+            start("link", "link", "relay")
+            start("robot-router", "link", "router", "--side", "robot")
         else:
-            procs.start("router", "router")
-        procs.start("inbox", "base", "inbox", "--connect", *base_connect)
-        procs.start("ui", "ui", "--connect", *base_connect)
-        procs.start("filter", "robot", "filter")
+            start("router", "router")
+        start("inbox", "base", "inbox", "--connect", *base_connect)
+        start("ui", "ui", "--connect", *base_connect)
+        start("filter", "robot", "filter")
         if opts["detector"]:
-            procs.start("trainer", "base", "trainer", "--connect", *base_connect)
-            procs.start("detector", "robot", "detector")
-        monitor = Monitor(cfg, robot_ep, cfg["bus"]["robot_id"])
+            start("trainer", "base", "trainer", "--connect", *base_connect)
+            start("detector", "robot", "detector")
+        monitor = Monitor(cfg, robot_ep, cfg.bus.robot_id)
         ui_url = f"http://127.0.0.1:{ports['ui']}"
-        robot_id = cfg["bus"]["robot_id"]
+        robot_id = cfg.bus.robot_id
 
         def base_sees_robot() -> bool:
             try:
@@ -310,16 +262,16 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
             from services.link.control import call
             prof = PROFILES[profile]
             if "set" in prof:
-                call(cfg["link"]["control"], "POST", "/set", prof["set"])
+                call(cfg.link.control, "POST", "/set", prof["set"])
             if "schedule" in prof:
-                call(cfg["link"]["control"], "POST", "/schedule", prof["schedule"])
+                call(cfg.link.control, "POST", "/schedule", prof["schedule"])
             notes.append(f"link profile {profile}: {json.dumps(prof)}")
 
         operator = OperatorSim(UiClient(ui_url), replay_truth(replay), opts["k"], opts["operator_delay"])
         op_thread = threading.Thread(target=operator.run, args=(stop_operator,), daemon=True, name="operator")
         op_thread.start()
         record["t0"] = time.time()
-        procs.start("camera", "robot", "camera")
+        start("camera", "robot", "camera")
         mission_timeout = frames / opts["fps"] * 2.0 + 60.0
         _wait(lambda: (monitor.poll(), monitor.max_frame() >= frames - 1)[1], mission_timeout, procs,
               f"the camera's {frames} frames")
@@ -350,7 +302,7 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
         if use_link:
             from services.link.control import call
             try:
-                record["link"] = call(cfg["link"]["control"], "GET", "/status")["counters"]
+                record["link"] = call(cfg.link.control, "GET", "/status")["counters"]
             except OSError as e:
                 notes.append(f"link status not read: {e}")
         try:
@@ -371,16 +323,17 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
     record["trainer_status"] = monitor.trainer
     record["frame_bytes"] = sum(b for s, (_, b) in monitor.frames.items() if s < frames)
     record["frames_seen"] = sum(1 for s in monitor.frames if s < frames)
+    record["scores"] = monitor.scores
     record["detections"] = monitor.detections
+    if monitor.inbox.overflowed:
+        notes.append(f"the monitor's queue was full: {monitor.inbox.overflowed} messages not recorded "
+                     "(lost scores are counted as such)")
     record["decisions"] = operator.records() if operator else []
     record["ground_truth"] = _mission_gt(replay, pass_len, frames)
     # the interesting-class boxes of every frame that has one (frame pixels), to tell a detection
     # on the object from one elsewhere
     truth = replay_truth(replay)
     record["frame_truth"] = {str(f): [[*map(float, b), c] for b, c in truth(f)] for f in range(frames) if truth(f)}
-    from eval.mission.report import parse_scores_log
-    log_path = run_dir / "scores.log"
-    record["scores_log"] = parse_scores_log(log_path.read_text()) if log_path.exists() else []
     record["interesting_classes"] = list(replay.interesting_classes)
     record["replay_sources"] = sorted({str(replay.dataset.images[s.image_index].path) for s in replay.segments})
     heads_dir = run_dir / "heads"
@@ -453,7 +406,7 @@ def evaluate_heads(record: dict, run_dir: Path, evaluator: HeadEvaluator) -> Non
     if not novel:
         record["notes"].append("no novel class in the stream: no AP to measure")
         return
-    applied = {d[2] for d in record["detections"]} | {record.get("detector_counters", {}).get("head_version", 0)}
+    applied = {d.head_version for d in record["detections"]} | {record.get("detector_counters", {}).get("head_version", 0)}
     rows = [{"t": 0.0, "applied": True, **evaluator.ap(None, novel)}]
     seen = {0}
     for h in record["heads"]:
@@ -471,8 +424,8 @@ def evaluate_heads(record: dict, run_dir: Path, evaluator: HeadEvaluator) -> Non
 # ---------------------------------------------------------------------------------------------
 def resolve_options(args, cfg) -> dict:
     quick = QUICK if args.quick else {}
-    ckpt = cfg["detector"]["checkpoint"] or str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt")
-    dataset = args.dataset or cfg["replay"]["dataset"] or (str(aquarium_dir()) if aquarium_dir().exists() else "")
+    ckpt = str(base_checkpoint(cfg.detector.checkpoint))
+    dataset = args.dataset or cfg.replay.dataset or (str(aquarium_dir()) if aquarium_dir().exists() else "")
     detector, why = True, ""
     if args.no_detector:
         detector, why = False, "--no-detector"
@@ -489,7 +442,7 @@ def resolve_options(args, cfg) -> dict:
     return {"dataset": str(Path(dataset).resolve()), "max_images": pick("max_images", 60),
             "passes": max(1, pick("passes", 2)), "fps": pick("fps", 5.0),
             "operator_delay": pick("operator_delay", 2.0), "eval_images": pick("eval_images", 100),
-            "ratio": args.ratio if args.ratio is not None else cfg["trainer"]["ratio"],
+            "ratio": args.ratio if args.ratio is not None else cfg.trainer.ratio,
             "target_ratio": args.target_ratio, "detector": detector, "why_no_detector": why,
             "checkpoint": str(Path(ckpt).resolve()) if detector else "", "quick": bool(args.quick),
             "startup_timeout": args.startup_timeout, "drain_timeout": args.drain_timeout}
@@ -504,7 +457,7 @@ def run(args, cfg) -> int:
     from shared.logs import setup_logging
     from eval.mission.report import write_report
 
-    setup_logging("eval-mission", cfg["runtime"]["log_level"])
+    setup_logging("eval-mission", cfg.runtime.log_level)
     limit_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -526,7 +479,7 @@ def run(args, cfg) -> int:
                     log.error("run %s failed: %s (logs in %s)", name, e, run_dir / "logs")
                     failed.append(f"run {name} failed: {str(e).splitlines()[0]} (logs in {run_dir / 'logs'})")
                     continue
-                (run_dir / "record.json").write_text(json.dumps(rec, default=float))
+                (run_dir / "record.json").write_text(json.dumps(rec, default=_jsonable))
                 records.append((rec, run_dir))
     if not records:
         print("airint eval mission: every run failed:\n" + "\n".join(failed), file=sys.stderr)
@@ -535,11 +488,11 @@ def run(args, cfg) -> int:
     if base["detector"]:
         exclude = {s for rec, _ in records for s in rec["replay_sources"]}
         log.info("held-out AP of the recorded heads (%d images)", base["eval_images"])
-        evaluator = HeadEvaluator(base["checkpoint"], cfg["backbone"]["weights"], base["dataset"], exclude,
+        evaluator = HeadEvaluator(base["checkpoint"], cfg.backbone.weights, base["dataset"], exclude,
                                   base["eval_images"])
         for rec, run_dir in records:
             evaluate_heads(rec, run_dir, evaluator)
-            (run_dir / "record.json").write_text(json.dumps(rec, default=float))
+            (run_dir / "record.json").write_text(json.dumps(rec, default=_jsonable))
     argv = sys.argv[sys.argv.index("mission") + 1:] if "mission" in sys.argv else []
     header = (f"`airint eval mission {' '.join(argv)}` on "
               f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; stream {Path(base['dataset']).name}, "

@@ -4,7 +4,9 @@ Frames arrive latest-wins; each is read against and written into the visual memo
 scenes go to the durable outbox, which sends them (highest score first) until acked. An
 "uninteresting" verdict writes that scene's features into the memory again, so similar scenes
 score lower from then on; verdicts are applied in the operator's order and acked cumulatively
-(``services/robot/feedback.py``).
+(``services/robot/feedback.py``). Every scored frame's scores go out as a :class:`FrameScore` on
+the robot-local ``{prefix}/{robot}/score`` (droppable; routed only to a subscriber, which
+``airint eval mission`` is).
 """
 from __future__ import annotations
 
@@ -17,9 +19,10 @@ import numpy as np
 import torch
 import zenoh
 
-from shared.wire.bus import LatestSlot, Mailbox, RateMeter, open_session, put, subscribe
+from shared.wire.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, put, subscribe
 from shared.vision.interest import InterestScorer
-from shared.wire.protocol import Detections, Feedback, FeedbackAck, Keys, ProtocolError, Scene, SceneAck, decode
+from shared.wire.protocol import (Detections, Feedback, FeedbackAck, FrameScore, Keys, ProtocolError, Scene, SceneAck,
+                                  decode)
 from shared.vision.selection import make_selector
 from services.robot.feedback import FeedbackOrder
 from services.robot.outbox import Outbox, PendingScene
@@ -33,13 +36,13 @@ class RobotFilter:
     """The filter's logic, free of Zenoh: feed it messages, it tells what to publish."""
 
     def __init__(self, cfg, scorer: InterestScorer, outbox: Outbox, memory_path: Path | None = None):
-        f = cfg["filter"]
-        self.robot = cfg["bus"]["robot_id"]
+        f = cfg.filter
+        self.robot = cfg.bus.robot_id
         self.scorer, self.outbox = scorer, outbox
-        self.select = make_selector(f["threshold_mode"], f["threshold"], f["target_ratio"],
-                                    f["ratio_window"], f["warmup_frames"])
-        self.feedback_writes = f["feedback_writes"]
-        self.feedback = FeedbackOrder(outbox, self.robot, self._apply_verdict, f["feedback_buffer"])
+        self.select = make_selector(f.threshold_mode, f.threshold, f.target_ratio,
+                                    f.ratio_window, f.warmup_frames)
+        self.feedback_writes = f.feedback_writes
+        self.feedback = FeedbackOrder(outbox, self.robot, self._apply_verdict, f.feedback_buffer)
         self.ack_due = False  # a verdict arrived: publish the cumulative feedback ack
         self.memory_path = memory_path
         self.bad = Rejections(log)
@@ -47,11 +50,10 @@ class RobotFilter:
         self.last_score = 0.0
         if memory_path and memory_path.exists():
             self._load_memory(memory_path)
-        d = cfg["detector"]  # fusion with the onboard detector (detector issue)
-        self.fuse, self.fuse_thresh, self.fuse_max_lag = d["fuse"], d["fuse_thresh"], d["fuse_max_lag_frames"]
+        d = cfg.detector  # fusion with the onboard detector (detector issue)
+        self.fuse, self.fuse_thresh, self.fuse_max_lag = d.fuse, d.fuse_thresh, d.fuse_max_lag_frames
         self.recent_detections: dict[int, Detections] = {}  # frame seq -> detections
-        # optional per-frame score log for `airint eval mission`: "frame_seq memory_score fused_score"
-        self.scores_log = open(f["scores_log"], "a", buffering=1) if f.get("scores_log") else None
+        self._score: FrameScore | None = None  # the last scored frame's, until taken (frame_score)
 
     def on_detections(self, key: str, payload: bytes) -> None:
         try:
@@ -99,8 +101,8 @@ class RobotFilter:
         by_memory = self.select(scored.score)
         confidence, boxes, head_version = self.informed_detection(frame.seq)
         by_detector = confidence >= self.fuse_thresh
-        if self.scores_log:
-            self.scores_log.write(f"{frame.seq} {scored.score:.6f} {max(scored.score, confidence):.6f}\n")
+        self._score = FrameScore(self.robot, frame.seq, time.time(), float(scored.score),
+                                 float(max(scored.score, confidence)), self.frames_scored)
         if not (by_memory or by_detector):
             return None
         source = "memory+detector" if by_memory and by_detector else "memory" if by_memory else "detector"
@@ -109,6 +111,11 @@ class RobotFilter:
                                      frame.width, frame.height, frame.jpeg, boxes, head_version))
         self.outbox.keep_features(seq, scored.features)
         return seq
+
+    def frame_score(self) -> FrameScore | None:
+        """What the last :meth:`on_frame` computed, once (None if it scored nothing since)."""
+        score, self._score = self._score, None
+        return score
 
     def on_ack(self, key: str, payload: bytes) -> None:
         try:
@@ -188,16 +195,16 @@ class RobotFilter:
 def main(cfg) -> int:
     log_ = start_service("filter", cfg)
     stop = stop_event()
-    robot, keys, ob = cfg["bus"]["robot_id"], Keys(cfg["bus"]["prefix"]), cfg["outbox"]
-    state = Path(cfg["runtime"]["state_dir"]) / robot
+    robot, keys, ob = cfg.bus.robot_id, Keys(cfg.bus.prefix), cfg.outbox
+    state = Path(cfg.runtime.state_dir) / robot
     state.mkdir(parents=True, exist_ok=True)
     scorer = InterestScorer.from_config(cfg)
-    outbox = Outbox(state / "outbox.sqlite", ob["max_count"], ob["max_bytes"], ob["in_flight"],
-                    ob["resend_timeout_s"], cfg["filter"]["feature_store"])
+    outbox = Outbox(state / "outbox.sqlite", ob.max_count, ob.max_bytes, ob.in_flight,
+                    ob.resend_timeout_s, cfg.filter.feature_store)
     core = RobotFilter(cfg, scorer, outbox, state / "memory.pt")
-    if cfg["memory"]["prefill"]:
+    if cfg.memory.prefill:
         from services.robot.sources import image_folder
-        log_.info("prefilled memory with %d scenes", scorer.prefill(image_folder(Path(cfg["memory"]["prefill"]))))
+        log_.info("prefilled memory with %d scenes", scorer.prefill(image_folder(Path(cfg.memory.prefill))))
     log_.info("outbox holds %d scenes from before", len(outbox))
     frames, control, detections, base_alive = LatestSlot(), Mailbox(), Mailbox(1000), Mailbox(1000)
     core.base_online = False
@@ -205,7 +212,7 @@ def main(cfg) -> int:
     # the filter must keep scoring (and selecting) frames meanwhile.
     sender, sending = ThreadPoolExecutor(1, thread_name_prefix="scene-sender"), None
     acker, acking = ThreadPoolExecutor(1, thread_name_prefix="feedback-acker"), None  # same reason
-    with open_session(cfg["zenoh"]) as session:
+    with open_session(cfg.zenoh) as session:
         subs = [subscribe(session, keys.frame(robot), frames),
                 subscribe(session, keys.scene_ack(robot), control),
                 subscribe(session, keys.feedback(robot), control),
@@ -229,7 +236,8 @@ def main(cfg) -> int:
                 log_.warning("sending the feedback ack failed (%s)", e)
 
         token = session.liveliness().declare_token(keys.alive(robot, "filter"))
-        status = StatusReporter(session, keys, robot, "filter", cfg["runtime"]["status_period_s"])
+        status = StatusReporter(session, keys, robot, "filter", cfg.runtime.status_period_s)
+        scores = declare_publisher(session, keys.score(robot), "score")  # DROP: never blocks the loop
         meter, last_snapshot = RateMeter(), time.monotonic()
         log_.info("scoring frames of %s (memory N=%d)", keys.frame(robot), scorer.memory.n)
         while not stop.is_set():
@@ -246,15 +254,19 @@ def main(cfg) -> int:
             if item is not None:
                 core.on_frame(*item)
                 meter.tick()
+                score = core.frame_score()
+                if score is not None:
+                    scores.put(score.encode())
             if sending is None or sending.done():
                 batch = core.scenes_to_send()
                 sending = sender.submit(put_scenes, batch) if batch else None
             status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced})
-            if time.monotonic() - last_snapshot > cfg["filter"]["snapshot_period_s"]:
+            if time.monotonic() - last_snapshot > cfg.filter.snapshot_period_s:
                 core.save_memory()
                 last_snapshot = time.monotonic()
         core.save_memory()
         token.undeclare()
+        scores.undeclare()
         for s in subs:
             s.undeclare()
         sender.shutdown(wait=False, cancel_futures=True)
