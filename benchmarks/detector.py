@@ -22,9 +22,9 @@ import numpy as np
 import torch
 
 from shared.detection.boxes import on_instance, truth_of
-from shared.paths import REPO_ROOT, aquarium_dir
+from shared.paths import aquarium_dir, base_checkpoint
 
-CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+CHECKPOINT = base_checkpoint()
 
 
 def _images(novel: str = "stingray"):
@@ -103,13 +103,13 @@ def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int |
         port = s.getsockname()[1]
     endpoint = f"tcp/127.0.0.1:{port}"
     base_cfg = load_config(env={})
-    router = open_session(base_cfg["zenoh"], mode="router", listen=[endpoint], connect=[])
+    router = open_session(base_cfg.zenoh, mode="router", listen=[endpoint], connect=[])
     tmp = tempfile.mkdtemp(prefix="airint-bench-")
     cfg = base_cfg.override({("zenoh", "connect"): [endpoint], ("bus", "robot_id"): "benchbot",
                              ("runtime", "state_dir"): tmp, ("detector", "score_thresh"): 0.3})
     if first_head_iters is not None:
         cfg = cfg.override({("trainer", "first_head_iters"): int(first_head_iters)})
-    keys = Keys(cfg["bus"]["prefix"])
+    keys = Keys(cfg.bus.prefix)
     trainer = TrainerCore(load_checkpoint(CHECKPOINT), Path(tmp) / "trainer", aquarium_dir(), idle_after_iters=500)
     robot = OnboardDetector(load_checkpoint(CHECKPOINT), "benchbot", 0.3)
     stops = [threading.Event(), threading.Event()]
@@ -117,7 +117,7 @@ def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int |
                threading.Thread(target=run_detector, args=(cfg, stops[1], robot), daemon=True)]
     for th in threads:
         th.start()
-    probe = open_session(cfg["zenoh"])
+    probe = open_session(cfg.zenoh)
     dets = Mailbox()
     sub = subscribe(probe, keys.detections("benchbot"), dets)
     frames = []

@@ -9,7 +9,7 @@ import argparse
 
 from cli.argtypes import non_negative_int, positive_float, positive_int
 
-from shared.paths import REPO_ROOT
+from shared.paths import base_checkpoint
 
 DEFAULT_BASE = "fish,jellyfish,penguin,shark"
 
@@ -42,7 +42,7 @@ def train_base(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-images", type=int, default=0, help="0 = all (smoke runs: a few)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--out", default=str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"), help="checkpoint to write")
+    p.add_argument("--out", default=str(base_checkpoint()), help="checkpoint to write")
     p.add_argument("--card", default=None, help="model card path (default: MODEL_CARD.md beside --out)")
     p.add_argument("--log-file", default=None, help="also write progress lines here")
     p.add_argument("--no-eval", action="store_true", help="skip the base AP evaluation")
@@ -50,7 +50,7 @@ def train_base(p: argparse.ArgumentParser) -> None:
 
 def eval_fsod(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default=None, help="YOLO directory or COCO JSON (default: the aquarium set)")
-    p.add_argument("--checkpoint", default=str(REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"), help="base detector checkpoint")
+    p.add_argument("--checkpoint", default=str(base_checkpoint()), help="base detector checkpoint")
     p.add_argument("--base", default="fish,jellyfish,penguin,shark", help="comma-separated base classes (in the checkpoint)")
     p.add_argument("--novel", default="puffin,starfish,stingray", help="comma-separated novel classes")
     p.add_argument("--shots", type=int, nargs="+", default=[1, 2, 3], help="K values: instances per novel class")

@@ -29,3 +29,9 @@ def aquarium_dir() -> Path:
 def subt_dir() -> Path:
     """SubT ground truth and reference scores (may not exist)."""
     return Path(os.environ.get("AIRINT_SUBT", shared_data_dir() / "subt"))
+
+
+def base_checkpoint(configured: str | os.PathLike = "") -> Path:
+    """The base detector: ``configured`` (config ``detector.checkpoint`` / ``trainer.checkpoint``, a flag)
+    or, when that is empty, the one committed in ``models/base/``. The one place that default lives."""
+    return Path(configured) if str(configured) else REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"

@@ -117,10 +117,10 @@ def test_committed_checkpoint_matches_its_model_card():
     import hashlib
     import re
 
-    from shared.paths import REPO_ROOT
+    from shared.paths import base_checkpoint
     from shared.vision.weights import weights_path
 
-    ckpt = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+    ckpt = base_checkpoint()
     card = ckpt.parent / "MODEL_CARD.md"
     if not ckpt.exists() or not weights_path().exists():
         pytest.skip("no committed checkpoint or no ImageNet weights in the cache")

@@ -8,10 +8,10 @@ import json
 
 import pytest
 
-from shared.paths import REPO_ROOT, aquarium_dir
+from shared.paths import aquarium_dir, base_checkpoint
 from shared.vision.weights import weights_path
 
-CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+CHECKPOINT = base_checkpoint()
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -24,7 +24,7 @@ from shared.config import load_config
 from shared.detection.data import load_split
 from shared.detection.model import last_layer, load_checkpoint, model_id
 from shared.detection.headsync import head_message
-from shared.paths import REPO_ROOT, aquarium_dir
+from shared.paths import aquarium_dir, base_checkpoint
 from shared.wire.protocol import (Annotation, Detections, Frame, HeadUpdate, Keys, SceneAck, Status, TrainerStatus,
                              decode)
 from services.base.trainer import TrainerCore, run as run_trainer
@@ -32,7 +32,7 @@ from services.robot.detector import OnboardDetector, run as run_detector
 from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
-CKPT = os.environ.get("AIRINT_TEST_CHECKPOINT") or REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+CKPT = os.environ.get("AIRINT_TEST_CHECKPOINT") or base_checkpoint()
 KEYS = Keys("airint")
 ROBOT = "testbot"
 NOVEL = "stingray"
@@ -54,7 +54,7 @@ def images():
 @pytest.fixture
 def router():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    session = open_session(load_config(env={})["zenoh"], mode="router", listen=[endpoint], connect=[])
+    session = open_session(load_config(env={}).zenoh, mode="router", listen=[endpoint], connect=[])
     yield endpoint
     session.close()
 
@@ -94,7 +94,7 @@ def test_annotation_to_robot_detection_with_restarts(router, images, tmp_path):
     def trainer_core():
         return TrainerCore(load_checkpoint(CKPT), tmp_path / "trainer", aquarium_dir(), idle_after_iters=300)
 
-    probe = open_session(cfg["zenoh"])
+    probe = open_session(cfg.zenoh)
     dets, heads = Mailbox(), Mailbox()
     subs = [subscribe(probe, KEYS.detections(ROBOT), dets), subscribe(probe, KEYS.head(), heads)]
     trainer = Running(run_trainer, cfg, trainer_core())
@@ -172,7 +172,7 @@ def test_a_new_class_first_head_comes_after_the_warmup_steps(router, images, tmp
     shots, _ = images
     cfg = load_config(env={}).override({("zenoh", "connect"): [router], ("runtime", "state_dir"): str(tmp_path),
                                         ("trainer", "head_period_s"): 60.0, ("trainer", "first_head_iters"): warmup})
-    probe = open_session(cfg["zenoh"])
+    probe = open_session(cfg.zenoh)
     heads = Mailbox()
     sub = subscribe(probe, KEYS.head(), heads)
     core = TrainerCore(load_checkpoint(CKPT), tmp_path / "trainer", aquarium_dir(), idle_after_iters=2000)
@@ -232,7 +232,7 @@ def test_detector_survives_bad_heads_replies_statuses_and_frames(router, images)
              "bad_checksum": dataclasses.replace(good_head, checksum="0" * 64).encode(),
              "other_model": head_message(last_layer(model), 1, "another-model").encode()}
     n_decode_errors = len(heads) - 2                      # checksum and model id are checked when applying
-    probe = open_session(load_config(env={})["zenoh"], connect=[router])
+    probe = open_session(load_config(env={}).zenoh, connect=[router])
     replies = list(heads.values())                        # the fake trainer answers each head query with one
 
     def on_query(q):
@@ -305,7 +305,7 @@ def test_trainer_survives_bad_annotations_and_odd_head_queries(router, images, t
     bad = {**bad_payloads(good.encode()),
            "missing_image": dataclasses.replace(good, id="ann-missing", image="no/such/image.jpg").encode(),
            "box_outside": msgpack.packb({**good.to_wire(), "id": "ann-out", "width": 10, "height": 10})}
-    probe = open_session(load_config(env={})["zenoh"], connect=[router])
+    probe = open_session(load_config(env={}).zenoh, connect=[router])
     status = StatusProbe(probe, KEYS.trainer_status())
     heads = Mailbox()
     head_sub = subscribe(probe, KEYS.head(), heads)

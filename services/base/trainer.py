@@ -25,12 +25,11 @@ from shared.detection.data import load_split
 from shared.detection.model import last_layer, load_checkpoint, model_id, read_bgr
 from shared.detection.fewshot import FineTuner, WeightedMixtureSampler, cache_image, imprint, k_shot_images
 from shared.detection.headsync import head_message
-from shared.paths import REPO_ROOT, aquarium_dir
+from shared.paths import aquarium_dir, base_checkpoint
 from shared.wire.protocol import Annotation, Keys, ProtocolError, TrainerStatus, decode
 from services.runtime import Rejections, start_service, stop_event
 
 log = logging.getLogger("trainer")
-DEFAULT_CHECKPOINT = REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
 
 
 class TrainerCore:
@@ -192,37 +191,30 @@ class TrainerCore:
                              bad_messages=self.bad.total)
 
 
-def _section(cfg, name: str) -> dict:
-    try:
-        return cfg[name]
-    except KeyError:
-        return {}
-
-
 def core_from_config(cfg) -> TrainerCore:
-    t = cfg["trainer"]
-    model = load_checkpoint(t["checkpoint"] or DEFAULT_CHECKPOINT, cfg["backbone"]["weights"])
-    image_root = t["image_root"] or _section(cfg, "base").get("data_dir") or "var/base"
-    state = Path(cfg["runtime"]["state_dir"]) / "trainer"
-    core = TrainerCore(model, state, Path(image_root), t["ratio"], t["lr"], t["batch"], t["idle_after_iters"],
-                       t["head_dtype"], imprint=t["imprint"], fixed=t["fixed"],
-                       regression=t["regression"])
-    dataset = t["base_dataset"] or (str(aquarium_dir()) if aquarium_dir().exists() else "")
-    if dataset and t["base_shots"] > 0:
-        images, _ = load_split(dataset, t["base_splits"], keep=core.base_classes)
-        log.info("base pool: %d images (%d-shot per base class)", core.add_base_images(images, t["base_shots"]),
-                 t["base_shots"])
+    t = cfg.trainer
+    model = load_checkpoint(base_checkpoint(t.checkpoint), cfg.backbone.weights)
+    image_root = t.image_root or cfg.base.data_dir or "var/base"
+    state = Path(cfg.runtime.state_dir) / "trainer"
+    core = TrainerCore(model, state, Path(image_root), t.ratio, t.lr, t.batch, t.idle_after_iters,
+                       t.head_dtype, imprint=t.imprint, fixed=t.fixed,
+                       regression=t.regression)
+    dataset = t.base_dataset or (str(aquarium_dir()) if aquarium_dir().exists() else "")
+    if dataset and t.base_shots > 0:
+        images, _ = load_split(dataset, t.base_splits, keep=core.base_classes)
+        log.info("base pool: %d images (%d-shot per base class)", core.add_base_images(images, t.base_shots),
+                 t.base_shots)
     return core
 
 
 def run(cfg, stop, core: TrainerCore | None = None) -> int:
     """The trainer until ``stop`` is set (tests pass their own event and core)."""
-    keys, t = Keys(cfg["bus"]["prefix"]), cfg["trainer"]
+    keys, t = Keys(cfg.bus.prefix), cfg.trainer
     core = core or core_from_config(cfg)
     latest = {"head": None}
     if core.state_dir and (core.state_dir / "head.msgpack").exists() and core.version:
         latest["head"] = (core.state_dir / "head.msgpack").read_bytes()
-    warmup = max(0, int(t["first_head_iters"]))
+    warmup = max(0, int(t.first_head_iters))
     # A class's bare imprint fires on about half the frames without it; a few fine-tuning steps
     # against the pool's background take that away (docs/detector.md, "The first head"). So a
     # head with a new class goes out after ``warmup`` iterations, not at once; until then the
@@ -244,7 +236,7 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
         if latest["head"] is not None:
             query.reply(keys.head(), latest["head"])
 
-    with open_session(cfg["zenoh"]) as session:
+    with open_session(cfg.zenoh) as session:
         sub = subscribe(session, keys.annotation(), annotations)
         queryable = session.declare_queryable(keys.head(), on_query)
         head_pub = declare_publisher(session, keys.head(), "weights")
@@ -279,9 +271,9 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
                 steps = warmup - (first_head_at - core.ft.iteration)
                 first_head_at = None
                 publish(f"new class, {steps} iterations after its imprint; loss {core.ft.last_loss:.3f}")
-            elif core.changed_since_publish and first_head_at is None and now - last_pub >= t["head_period_s"]:
+            elif core.changed_since_publish and first_head_at is None and now - last_pub >= t.head_period_s:
                 publish(f"iteration {core.ft.iteration}, loss {core.ft.last_loss:.3f}")
-            if now - last_status >= t["status_period_s"]:
+            if now - last_status >= t.status_period_s:
                 status_pub.put(core.status(meter.rate()).encode())
                 last_status = now
         token.undeclare()

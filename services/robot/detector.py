@@ -134,17 +134,17 @@ class HeadFollower:
 
 
 def core_from_config(cfg) -> OnboardDetector:
-    from services.base.trainer import DEFAULT_CHECKPOINT
+    from shared.paths import base_checkpoint
 
-    model = load_checkpoint(cfg["detector"]["checkpoint"] or DEFAULT_CHECKPOINT, cfg["backbone"]["weights"])
-    return OnboardDetector(model, cfg["bus"]["robot_id"], cfg["detector"]["score_thresh"], cfg["detector"]["proposals"])
+    model = load_checkpoint(base_checkpoint(cfg.detector.checkpoint), cfg.backbone.weights)
+    return OnboardDetector(model, cfg.bus.robot_id, cfg.detector.score_thresh, cfg.detector.proposals)
 
 
 def run(cfg, stop, core: OnboardDetector | None = None) -> int:
-    robot, keys = cfg["bus"]["robot_id"], Keys(cfg["bus"]["prefix"])
+    robot, keys = cfg.bus.robot_id, Keys(cfg.bus.prefix)
     core = core or core_from_config(cfg)
     frames, heads, trainer_up, trainer_status = LatestSlot(), Mailbox(100), Mailbox(100), LatestSlot()
-    follower = HeadFollower(core, cfg["detector"]["head_requery_s"])
+    follower = HeadFollower(core, cfg.detector.head_requery_s)
 
     query_errors = [0]  # error replies to head queries (counted; a later query or put brings the head)
 
@@ -158,14 +158,14 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
         if sample.kind == zenoh.SampleKind.PUT:
             trainer_up.offer(str(sample.key_expr), b"")
 
-    with open_session(cfg["zenoh"]) as session:
+    with open_session(cfg.zenoh) as session:
         subs = [subscribe(session, keys.frame(robot), frames), subscribe(session, keys.head(), heads),
                 subscribe(session, keys.trainer_status(), trainer_status),
                 session.liveliness().declare_subscriber(keys.alive("base", "trainer"), on_token, history=True)]
         pub = declare_publisher(session, keys.detections(robot), "status")
         token = session.liveliness().declare_token(keys.alive(robot, "detector"))
-        status = StatusReporter(session, keys, robot, "detector", cfg["runtime"]["status_period_s"])
-        timeout = cfg["detector"]["head_query_timeout_s"]
+        status = StatusReporter(session, keys, robot, "detector", cfg.runtime.status_period_s)
+        timeout = cfg.detector.head_query_timeout_s
         session.get(keys.head(), on_reply, timeout=timeout)
         follower.asked(time.monotonic())
         meter = RateMeter()
