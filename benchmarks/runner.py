@@ -51,7 +51,7 @@ def bench_filter(cfg, frames: int = 200) -> dict:
     rows = np.array(rows[5:]) * 1000  # the first frames warm up allocators and FFT plans
     med = np.median(rows, axis=0)
     frame_ms = float(np.median(rows.sum(axis=1)))
-    return {"frames": len(rows), "input_size": cfg["backbone"]["input_size"], "memory_size": cfg["memory"]["size"],
+    return {"frames": len(rows), "input_size": cfg.backbone.input_size, "memory_size": cfg.memory.size,
             "feature_shape": list(scorer.memory.shape), "stream": replay.description,
             "frame_ms_median": frame_ms, "frames_per_s": 1000.0 / frame_ms,
             "decode_ms_median": float(med[0]), "backbone_ms_median": float(med[1]),
@@ -107,6 +107,14 @@ def write_markdown(results: dict, path: Path) -> None:
                      f"{b['annotation_to_robot_head_s']:.2f}) | |"] if (b := d.get("bare_imprint")) else []),
                   f"| head payload bytes (now / 20 classes) | {d['head_payload_bytes']} / "
                   f"{d['head_payload_bytes_20_classes']} | <= 1 MB |"]
+    pr = results.get("protocol")
+    if pr:  # benchmarks/protocol.py: our declaration first, then the libraries it was chosen against
+        (_, ours), *others = pr["candidates"].items()
+        libs = "; ".join(name.split(" (")[0] for name, _ in others)
+        for op, what in (("decode", "decode"), ("encode", "encode (with its check)")):
+            lines.append(f"| wire {what} us, scene ({pr['scene_payload_bytes'] // 1000} kB) / frame: "
+                         f"shared/wire/protocol.py ({libs}) | {_us_pair(ours, op)} "
+                         f"({'; '.join(_us_pair(row, op) for _, row in others)}) | |")
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -124,9 +132,9 @@ def bench_mission(cfg, max_frames: int = 0) -> dict:
     from shared.vision.selection import make_selector
 
     replay = replay_from_config(cfg)
-    f = cfg["filter"]
+    f = cfg.filter
     scorer = InterestScorer.from_config(cfg)
-    select = make_selector(f["threshold_mode"], f["threshold"], f["target_ratio"], f["ratio_window"], f["warmup_frames"])
+    select = make_selector(f.threshold_mode, f.threshold, f.target_ratio, f.ratio_window, f.warmup_frames)
     scores, sent, frame_bytes, sent_bytes = [], 0, 0, 0
     for i, fr in enumerate(replay):
         if max_frames and i >= max_frames:
@@ -149,6 +157,10 @@ def bench_mission(cfg, max_frames: int = 0) -> dict:
     return out
 
 
+def _us_pair(row: dict, op: str) -> str:
+    return f"{row[f'scene_{op}_us']:.1f} / {row[f'frame_{op}_us']:.1f}"
+
+
 def _seconds(v) -> str:
     return "none in 60 s" if v is None else f"{v:.2f}"
 
@@ -157,7 +169,7 @@ def main(cfg, out: str, quick: bool = False) -> int:
     from services.runtime import limit_threads
     from benchmarks.memory import bench_memory
 
-    threads = cfg["runtime"]["torch_threads"]
+    threads = cfg.runtime.torch_threads
     limit_threads(threads)
     results = {"machine": _machine(threads)}
     print("bench: filter frames/s ...", flush=True)
@@ -175,6 +187,9 @@ def main(cfg, out: str, quick: bool = False) -> int:
     print("bench: detector ...", flush=True)
     from benchmarks.detector import bench_detector
     results["detector"] = bench_detector(quick=quick)
+    print("bench: protocol encode/decode ...", flush=True)
+    from benchmarks.protocol import bench_protocol
+    results["protocol"] = bench_protocol(budget_s=1.0 if quick else 2.5)
     out_path = Path(out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(results, indent=2) + "\n")

@@ -22,7 +22,7 @@ def run(args: argparse.Namespace, cfg) -> int:
     from shared.vision.interest import InterestScorer
     from shared.vision.selection import make_selector
 
-    limit_threads(cfg["runtime"]["torch_threads"])
+    limit_threads(cfg.runtime.torch_threads)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     gt_path = Path(args.ground_truth) if args.ground_truth else None
@@ -42,9 +42,9 @@ def run(args: argparse.Namespace, cfg) -> int:
     if gt_path and not gt_path.exists():
         print(f"airint eval interest: error: ground truth not found: {gt_path}", file=sys.stderr)
         return 2
-    f = cfg["filter"]
+    f = cfg.filter
     scorer = InterestScorer.from_config(cfg)
-    select = make_selector(f["threshold_mode"], f["threshold"], f["target_ratio"], f["ratio_window"], f["warmup_frames"])
+    select = make_selector(f.threshold_mode, f.threshold, f.target_ratio, f.ratio_window, f.warmup_frames)
     n = sent = 0
     t0 = time.perf_counter()
     with open(out, "w") as fh:

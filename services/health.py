@@ -10,9 +10,9 @@ from shared.wire.protocol import Keys
 
 
 def main(cfg, service: str, timeout: float = 3.0) -> int:
-    keys = Keys(cfg["bus"]["prefix"])
-    robot = cfg["bus"]["robot_id"]
-    with open_session(cfg["zenoh"]) as session:
+    keys = Keys(cfg.bus.prefix)
+    robot = cfg.bus.robot_id
+    with open_session(cfg.zenoh) as session:
         replies = list(session.liveliness().get(keys.alive(robot, service), timeout=timeout))
     alive = any(r.ok is not None for r in replies)
     print(f"{keys.alive(robot, service)}: {'alive' if alive else 'not found'}")

@@ -32,8 +32,8 @@ def limit_threads(n: int, uses_torch: bool = True) -> None:
 
 
 def start_service(name: str, cfg, uses_torch: bool = True) -> logging.Logger:
-    limit_threads(cfg["runtime"]["torch_threads"], uses_torch)
-    return setup_logging(name, cfg["runtime"]["log_level"])
+    limit_threads(cfg.runtime.torch_threads, uses_torch)
+    return setup_logging(name, cfg.runtime.log_level)
 
 
 def stop_event() -> threading.Event:

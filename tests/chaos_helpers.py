@@ -114,7 +114,7 @@ def control_latency(robot_ep: str, base_ep: str, seconds: float = 8.0, bulk_byte
     ``down`` base → robot (weights, verdicts). Latency percentiles in seconds of the pings sent
     after ``warmup_s``; ``lost`` counts pings that never arrived.
     """
-    zcfg = load_config(env={})["zenoh"]
+    zcfg = load_config(env={}).zenoh
     robot = open_session(zcfg, connect=[robot_ep])
     base = open_session(zcfg, connect=[base_ep])
     seen = {"up": [], "down": []}

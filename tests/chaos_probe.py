@@ -23,7 +23,7 @@ def main() -> int:
     p.add_argument("--qos", default="control")
     p.add_argument("--out")
     a = p.parse_args()
-    with open_session(load_config(env={})["zenoh"], connect=[a.connect]) as s:
+    with open_session(load_config(env={}).zenoh, connect=[a.connect]) as s:
         end = time.time() + a.seconds
         if a.mode == "ping":
             pub = s.declare_publisher(a.key, **qos_kwargs(a.qos))

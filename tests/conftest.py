@@ -15,7 +15,7 @@ from tests.procs import free_port
 @pytest.fixture
 def zenoh_router():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    session = open_session(load_config(env={})["zenoh"], mode="router", listen=[endpoint], connect=[])
+    session = open_session(load_config(env={}).zenoh, mode="router", listen=[endpoint], connect=[])
     try:
         yield endpoint
     finally:

@@ -35,7 +35,7 @@ class Base:
         self.stop = threading.Event()
         self.inbox = threading.Thread(target=inbox.run, args=(self.cfg, self.stop), daemon=True)
         self.inbox.start()
-        self.robot = open_session(self.cfg["zenoh"])
+        self.robot = open_session(self.cfg.zenoh)
         self.acks, self.feedback, self.annotations = [], Mailbox(), Mailbox()
         self.subs = [self.robot.declare_subscriber(KEYS.scene_ack(ROBOT), self._on_ack),
                      subscribe(self.robot, KEYS.feedback(ROBOT), self.feedback),
@@ -43,8 +43,8 @@ class Base:
         self.tokens: set[str] = set()
         self.subs.append(self.robot.liveliness().declare_subscriber(KEYS.alive_all(), self._on_token, history=True))
         assert wait_until(lambda: KEYS.alive("base", "inbox") in self.tokens, 10), "inbox did not come up"
-        self.store = Store(self.cfg["base"]["data_dir"])
-        self.ui_session = open_session(self.cfg["zenoh"])
+        self.store = Store(self.cfg.base.data_dir)
+        self.ui_session = open_session(self.cfg.zenoh)
         self.publisher = ZenohPublisher(self.ui_session, KEYS)
         self.client = TestClient(create_app(self.store, self.publisher, LiveSettings(poll_s=0.05)))
         assert wait_until(self.publisher.connected, 5)

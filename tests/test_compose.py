@@ -114,18 +114,18 @@ def test_every_dialled_endpoint_is_listened_on_a_shared_network():
 def test_ports_and_keys_agree_with_the_native_defaults():
     cfg = load_config(env={})
     port = lambda endpoint: int(endpoint.rsplit(":", 1)[1])  # noqa: E731
-    native = {"router-robot": port(cfg["zenoh"]["router_listen"][0]), "link": port(cfg["link"]["relay_listen"]),
-              "router-base": port(cfg["link"]["base_router_listen"])}
+    native = {"router-robot": port(cfg.zenoh.router_listen[0]), "link": port(cfg.link.relay_listen),
+              "router-base": port(cfg.link.base_router_listen)}
     for s in SERVICES.values():
         cmd = s["command"]
         k = kind(cmd)
         if k in native:
             assert port(flag(cmd, "--listen")) == native[k], cmd
         if k == "router-base":
-            assert port(flag(cmd, "--link")) == port(cfg["link"]["base_link_listen"])
-        assert "--prefix" not in cmd or flag(cmd, "--prefix") == cfg["bus"]["prefix"]
+            assert port(flag(cmd, "--link")) == port(cfg.link.base_link_listen)
+        assert "--prefix" not in cmd or flag(cmd, "--prefix") == cfg.bus.prefix
     ui = SERVICES["ui"]
-    assert ui["ports"] == [f"127.0.0.1:{cfg['ui']['port']}:{flag(ui['command'], '--port')}"]
+    assert ui["ports"] == [f"127.0.0.1:{cfg.ui.port}:{flag(ui['command'], '--port')}"]
 
 
 def test_each_robot_keeps_one_id_on_its_own_network():

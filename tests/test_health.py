@@ -16,7 +16,7 @@ def health(endpoint, *args):
 
 
 def test_health_follows_the_liveliness_token(zenoh_router):
-    with open_session(load_config(env={})["zenoh"], connect=[zenoh_router]) as s:
+    with open_session(load_config(env={}).zenoh, connect=[zenoh_router]) as s:
         token = s.liveliness().declare_token("airint/alive/r9/filter")
         ok = health(zenoh_router, "filter", "--robot-id", "r9")
         assert ok.returncode == 0 and "alive" in ok.stdout, ok.stderr

@@ -41,7 +41,7 @@ class Counter:
     """Robot-side publisher of a counter every 50 ms (control QoS); base-side receiver with times."""
 
     def __init__(self, t: TwoRouters):
-        zcfg = load_config(env={})["zenoh"]
+        zcfg = load_config(env={}).zenoh
         self.t = t
         self.robot = open_session(zcfg, connect=[t.robot_endpoint])
         self.base = open_session(zcfg, connect=[t.base_endpoint])
@@ -227,7 +227,7 @@ def test_base_router_ping_answers_odd_queries_and_survives_them():
     session = None
     try:
         assert router.wait_for_output("base router", 30), router.output
-        session = open_session(load_config(env={})["zenoh"], connect=[listen])
+        session = open_session(load_config(env={}).zenoh, connect=[listen])
         odd = [(ping, b""), (ping, b"\xc1"), (ping, b"\x92" + b"\xff" * (9 * 1024 * 1024)),
                (ping + "?;;&&=x=;", None), (ping + "?_time=[garbage]", b"\x00"), ("airint/base/**", None),
                ("airint/*/router/ping", b"ping")]

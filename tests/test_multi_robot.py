@@ -99,7 +99,7 @@ def test_every_robot_runs_the_trainers_latest_head(zenoh_router, tmp_path):
     detectors = {r: Service(f"detector-{r}", ["robot", "detector", "--robot-id", r, "--connect", zenoh_router,
                                               "--state-dir", str(tmp_path / r)], env) for r in ROBOTS}
     procs += detectors.values()
-    robot = open_session(load_config(env={})["zenoh"], connect=[zenoh_router])
+    robot = open_session(load_config(env={}).zenoh, connect=[zenoh_router])
     try:
         api = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5)
         scene = make_scene("ugv1", seq=1, width=320, height=240)

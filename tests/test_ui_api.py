@@ -12,6 +12,7 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
+from shared.data.datasets import FormatError, load_dataset
 from shared.wire.protocol import Keys
 from services.annotator_ui.app import create_app
 from services.annotator_ui.publisher import redeliver
@@ -393,6 +394,57 @@ def test_import_yolo_with_class_names(client, store):
                                   {"box": [0, 50, 100, 100], "label": "puffin"}]
     assert anns[100]["boxes"] == []
     assert client.get(anns[200]["image_url"]).headers["content-type"] == "image/png"
+
+
+#: Boxes, a class on its own line, a comment, and a segmentation polygon (a triangle) whose
+#: bounding box is x 0.1..0.4, y 0.2..0.6.
+YOLO_LABELS = (b"0 0.5 0.5 0.5 0.2\n# a comment\n1 0.25 0.75 0.5 0.5\n"
+               b"1 0.1 0.2 0.4 0.2 0.25 0.6\n0 0.7 0.3 0.125 0.25\n")
+
+
+def test_the_import_and_the_replay_read_a_yolo_file_as_the_same_boxes(client, tmp_path):
+    jpg = make_jpeg(200, 100, seed=3)
+    r = client.post("/api/import", files=[("annotations", upload("a.txt", YOLO_LABELS)),
+                                          ("classes", upload("classes.txt", b"jellyfish\npuffin\n")),
+                                          ("images", upload("a.jpg", jpg))])
+    assert r.status_code == 200, r.text
+    imported = [(b["label"], b["box"]) for b in client.get("/api/annotations").json()[0]["boxes"]]
+    root = tmp_path / "yolo"
+    for sub in ("images", "labels"):
+        (root / "train" / sub).mkdir(parents=True)
+    (root / "train" / "images" / "a.jpg").write_bytes(jpg)
+    (root / "train" / "labels" / "a.txt").write_bytes(YOLO_LABELS)
+    (root / "data.yaml").write_text("names: [jellyfish, puffin]\n")
+    ds = load_dataset(root)
+    assert not ds.warnings and ds.dropped_boxes == 0
+    replayed = [(ds.class_names[c], [round(v, 4) for v in box]) for c, *box in ds.images[0].boxes]
+    assert imported == replayed                             # the import stores pixels to 4 decimals
+    # the polygon row became its bounding box on both sides
+    assert imported[2] == ("puffin", [20, 20, 80, 60])
+
+
+@pytest.mark.parametrize("row, words", [("1 0.1 0.2 0.4 0.2 0.25", "got 6 values"),
+                                        ("1 0.1 0.2 0.4 0.2 nan 0.6", "finite numbers"),
+                                        ("2 0.1 0.2 0.4 0.2 0.25 0.6", "class 2 is not in the 2 class names")])
+def test_the_import_and_the_replay_refuse_a_bad_row_alike(client, tmp_path, row, words):
+    label = b"0 0.5 0.5 0.5 0.2\n" + row.encode() + b"\n"
+    r = client.post("/api/import", files=[("annotations", upload("a.txt", label)),
+                                          ("classes", upload("classes.txt", b"jellyfish\npuffin\n")),
+                                          ("images", upload("a.jpg", make_jpeg(200, 100)))])
+    assert r.status_code == 422
+    msg = r.json()["detail"][0]["msg"]
+    assert msg.startswith("a.txt line 2: ") and words in msg
+    root = tmp_path / "yolo"
+    for sub in ("images", "labels"):
+        (root / sub).mkdir(parents=True)
+    (root / "images" / "a.jpg").write_bytes(make_jpeg(200, 100))
+    (root / "labels" / "a.txt").write_bytes(label)
+    (root / "classes.txt").write_text("jellyfish\npuffin\n")
+    with pytest.raises(FormatError) as e:
+        load_dataset(root, strict=True)
+    assert str(e.value) == f"{root / 'labels' / 'a.txt'}{msg[len('a.txt'):]}"   # the same message
+    with pytest.warns(UserWarning, match="problem"):
+        assert len(load_dataset(root).images[0].boxes) == 1  # not strict: the row is left out, with a warning
 
 
 def coco_file(**over):

@@ -75,7 +75,7 @@ def base_processes(zenoh_router, tmp_path):
 def test_operator_judges_and_annotates_in_the_browser(chromium, base_processes, tmp_path):
     url, endpoint = base_processes
     cfg = base_cfg(tmp_path, endpoint)
-    robot = open_session(cfg["zenoh"])
+    robot = open_session(cfg.zenoh)
     feedback, annotations = Mailbox(), Mailbox()
     subs = [subscribe(robot, KEYS.feedback(ROBOT), feedback), subscribe(robot, KEYS.annotation(), annotations)]
     tokens = [robot.liveliness().declare_token(KEYS.alive(ROBOT, s)) for s in ("camera", "filter")]
@@ -214,7 +214,7 @@ def base_with_link(zenoh_router, tmp_path):
 
 def test_link_panel_shows_and_changes_the_link(chromium, base_with_link, tmp_path):
     url, endpoint, control, server = base_with_link
-    robot = open_session(base_cfg(tmp_path, endpoint)["zenoh"])
+    robot = open_session(base_cfg(tmp_path, endpoint).zenoh)
     token = robot.liveliness().declare_token(KEYS.alive(ROBOT, "filter"))
     put(robot, KEYS.status(ROBOT), Status(ROBOT, "filter", time.time(), 5.0, {"outbox_count": 0}).encode(), "status")
     card = '#links .link-card[data-link="link"]'

@@ -155,9 +155,9 @@ def test_link_controls_setting():
     for bad in (["no port"], ["a b=127.0.0.1:1"], ["x=1.2.3.4:5", "x=1.2.3.4:6"]):
         with pytest.raises(ValueError, match="ui.link_controls"):
             parse_link_controls(bad)
-    assert load_config(env={})["ui"]["link_controls"] == []
+    assert load_config(env={}).ui.link_controls == []
     cfg = load_config(env={"AIRINT__UI__LINK_CONTROLS": '["ugv1=127.0.0.1:7480"]'})
-    assert parse_link_controls(cfg["ui"]["link_controls"])[0].robot == "ugv1"
+    assert parse_link_controls(cfg.ui.link_controls)[0].robot == "ugv1"
 
 
 def test_cli_flag_and_launcher_pass_the_relays_control_to_the_ui():
@@ -168,6 +168,6 @@ def test_cli_flag_and_launcher_pass_the_relays_control_to_the_ui():
     assert overrides(args)[("ui", "link_controls")] == ["127.0.0.1:1", "ugv2=127.0.0.1:2"]
     cfg = load_config(env={})
     ui = dict(service_commands(None, cfg))["ui"]
-    assert ui[ui.index("--link-control") + 1] == cfg["link"]["control"]
+    assert ui[ui.index("--link-control") + 1] == cfg.link.control
     cfg = load_config(env={"AIRINT__UI__LINK_CONTROLS": '["ugv9=127.0.0.1:9"]'})
     assert "--link-control" not in dict(service_commands(None, cfg))["ui"]   # the config's own list wins

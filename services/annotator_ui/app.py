@@ -69,23 +69,23 @@ def create_app(store: Store, publisher: Publisher, settings: LiveSettings | None
 def main(cfg) -> int:
     start_service("ui", cfg, uses_torch=False)
     stop = stop_event()  # uvicorn re-raises the signal that stopped it: then it only sets this event
-    keys, ui = Keys(cfg["bus"]["prefix"]), cfg["ui"]
-    settings = LiveSettings(poll_s=ui["live_poll_s"], status_period_s=cfg["runtime"]["status_period_s"],
-                            stale_after_s=max(5.0, 3 * cfg["runtime"]["status_period_s"]))
-    links = parse_link_controls(ui["link_controls"])
-    store = Store(cfg["base"]["data_dir"])
+    keys, ui = Keys(cfg.bus.prefix), cfg.ui
+    settings = LiveSettings(poll_s=ui.live_poll_s, status_period_s=cfg.runtime.status_period_s,
+                            stale_after_s=max(5.0, 3 * cfg.runtime.status_period_s))
+    links = parse_link_controls(ui.link_controls)
+    store = Store(cfg.base.data_dir)
     try:
-        with open_session(cfg["zenoh"]) as session:
+        with open_session(cfg.zenoh) as session:
             publisher = ZenohPublisher(session, keys)
             token = session.liveliness().declare_token(keys.alive("base", "ui"))
-            redelivery = Redelivery(session, keys, store, publisher, ui["redeliver"])
-            sync = FeedbackSync(session, keys, store, publisher, ui["feedback_resend_s"], ui["redeliver"])
-            server = uvicorn.Server(uvicorn.Config(create_app(store, publisher, settings, links), host=ui["host"],
-                                                   port=ui["port"], log_config=None, access_log=False,
-                                                   lifespan="off", log_level=cfg["runtime"]["log_level"].lower()))
-            log.info("serving %s on http://%s:%d (API docs at /docs)", store.root, ui["host"], ui["port"])
-            if ui["host"] not in ("127.0.0.1", "localhost", "::1"):
-                log.warning("bound to %s: the UI is reachable from the network, without authentication", ui["host"])
+            redelivery = Redelivery(session, keys, store, publisher, ui.redeliver)
+            sync = FeedbackSync(session, keys, store, publisher, ui.feedback_resend_s, ui.redeliver)
+            server = uvicorn.Server(uvicorn.Config(create_app(store, publisher, settings, links), host=ui.host,
+                                                   port=ui.port, log_config=None, access_log=False,
+                                                   lifespan="off", log_level=cfg.runtime.log_level.lower()))
+            log.info("serving %s on http://%s:%d (API docs at /docs)", store.root, ui.host, ui.port)
+            if ui.host not in ("127.0.0.1", "localhost", "::1"):
+                log.warning("bound to %s: the UI is reachable from the network, without authentication", ui.host)
             try:
                 if not stop.is_set():  # a stop that came while the session was opening
                     server.run()

@@ -179,18 +179,18 @@ class Inbox:
 
 def run(cfg, stop) -> int:
     """The inbox until ``stop`` is set (tests pass their own event; ``main`` a signal one)."""
-    keys, base = Keys(cfg["bus"]["prefix"]), cfg["base"]
-    store = Store(base["data_dir"])
+    keys, base = Keys(cfg.bus.prefix), cfg.base
+    store = Store(base.data_dir)
     store.forget_liveliness()
     inbox = Inbox(store, keys)
-    scenes, statuses, tokens = Mailbox(base["scene_queue"]), Mailbox(), Mailbox()
+    scenes, statuses, tokens = Mailbox(base.scene_queue), Mailbox(), Mailbox()
 
     def on_token(sample: zenoh.Sample) -> None:  # copy and return: never block a zenoh callback
         tokens.offer(str(sample.key_expr), b"+" if sample.kind == zenoh.SampleKind.PUT else b"-")
 
     started, last_beat = time.time(), 0.0
     try:
-        with open_session(cfg["zenoh"]) as session:
+        with open_session(cfg.zenoh) as session:
             subs = [subscribe(session, keys.scenes("*"), scenes),
                     subscribe(session, keys.status("*"), statuses),
                     session.liveliness().declare_subscriber(keys.alive_all(), on_token, history=True)]

@@ -216,7 +216,7 @@ def run_command(cmd: str, args, cfg) -> int:
 
     from services.link.emulator import load_schedule, schedule_to_wire
 
-    control = cfg["link"]["control"]
+    control = cfg.link.control
     try:
         if cmd == "set":
             changes = set_changes(args)

@@ -263,6 +263,6 @@ def schedule_to_wire(steps: Iterable[Step]) -> dict:
 
 def settings_from_config(cfg) -> LinkSettings:
     """The impairment a link emulator starts with: config ``link.loss_pct``, ``delay_ms``, … ."""
-    link = cfg["link"]
-    return LinkSettings(loss_pct=link["loss_pct"], delay_ms=link["delay_ms"], jitter_ms=link["jitter_ms"],
-                        rate_kbit=link["rate_kbit"])
+    link = cfg.link
+    return LinkSettings(loss_pct=link.loss_pct, delay_ms=link.delay_ms, jitter_ms=link.jitter_ms,
+                        rate_kbit=link.rate_kbit)

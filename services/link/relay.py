@@ -208,11 +208,11 @@ def main(cfg, schedule_file: str | None = None) -> int:
     from services.link.control import serve_control, split_hostport
     from services.runtime import stop_event
 
-    link = cfg["link"]
-    setup_logging("link", cfg["runtime"]["log_level"])
-    control = LinkControl(settings_from_config(cfg), seed=link["seed"])
-    relay = Relay(control, split_hostport(link["relay_listen"]), split_hostport(link["base_link_listen"]))
-    server = serve_control(control, *split_hostport(link["control"]))
+    link = cfg.link
+    setup_logging("link", cfg.runtime.log_level)
+    control = LinkControl(settings_from_config(cfg), seed=link.seed)
+    relay = Relay(control, split_hostport(link.relay_listen), split_hostport(link.base_link_listen))
+    server = serve_control(control, *split_hostport(link.control))
     if schedule_file:
         control.start_schedule(load_schedule(schedule_file))
     stop = stop_event()

@@ -18,28 +18,28 @@ def main(cfg, side: str, listen: list[str] | None, link_addr: str | None) -> int
     from services.link import topology
     from services.runtime import stop_event
 
-    log = setup_logging(f"{side}-router", cfg["runtime"]["log_level"])
+    log = setup_logging(f"{side}-router", cfg.runtime.log_level)
     stop = stop_event()
     if side == "robot":
         conf = topology.robot_router_config(cfg, listen, link_addr)
-        where = f"services on {', '.join(listen or cfg['zenoh']['router_listen'])}; link to " + \
-                ", ".join(topology.link_endpoints(link_addr or cfg["link"]["relay_listen"],
-                                                  cfg["link"]["priority_bands"], cfg["link"]["tls"]))
+        where = f"services on {', '.join(listen or cfg.zenoh.router_listen)}; link to " + \
+                ", ".join(topology.link_endpoints(link_addr or cfg.link.relay_listen,
+                                                  cfg.link.priority_bands, cfg.link.tls))
     else:
         conf = topology.base_router_config(cfg, listen, link_addr)
-        where = f"services on {', '.join(listen or [cfg['link']['base_router_listen']])}; link at " + \
+        where = f"services on {', '.join(listen or [cfg.link.base_router_listen])}; link at " + \
                 topology.base_link_endpoint(cfg, link_addr)
-    bands = {"-".join(map(str, r)) for r in topology.check_bands(cfg["link"]["priority_bands"])} if side == "robot" else set()
+    bands = {"-".join(map(str, r)) for r in topology.check_bands(cfg.link.priority_bands)} if side == "robot" else set()
     bands = bands or ({"all"} if side == "robot" else set())
     from shared.wire.protocol import Keys
 
-    keys = Keys(cfg["bus"]["prefix"])
+    keys = Keys(cfg.bus.prefix)
     session = zenoh.open(conf)
     log.info("%s router %s: %s", side, session.info.zid(), where)
     # Each router shows itself with a liveliness token (the UI lists it like a service); the robot
     # router also watches the base router's token: links up but no token means routing did not
     # come back over the new links (seen with zenoh 1.10 after outages), so it restarts itself.
-    me = keys.alive(cfg["bus"]["robot_id"] if side == "robot" else "base", "router")
+    me = keys.alive(cfg.bus.robot_id if side == "robot" else "base", "router")
     token = session.liveliness().declare_token(me)
     peer_tokens: set[str] = set()
 
@@ -48,7 +48,7 @@ def main(cfg, side: str, listen: list[str] | None, link_addr: str | None) -> int
 
     watched = session.liveliness().declare_subscriber(keys.alive("base", "router"), on_peer, history=True) \
         if side == "robot" else None
-    lease_s = cfg["link"]["lease_ms"] / 1000.0
+    lease_s = cfg.link.lease_ms / 1000.0
     # The end-to-end probe: the base router answers a query on every priority band; the robot router
     # asks all the time. Links "up" with no answer for a while is the other stuck state seen with
     # zenoh 1.10 after flapping (transports and tokens look fine, nothing is routed).
@@ -59,8 +59,8 @@ def main(cfg, side: str, listen: list[str] | None, link_addr: str | None) -> int
     probe = PathProbe(session, ping_key, lease_s, stop) if side == "robot" else None
     reopen = watch_links(session, log, stop, bands, lease_s,
                          (lambda: bool(peer_tokens)) if side == "robot" else None, probe,
-                         cfg["link"]["fresh_answer_ms"] / 1000.0,
-                         split_link(link_addr or cfg["link"]["relay_listen"]) if side == "robot" else None)
+                         cfg.link.fresh_answer_ms / 1000.0,
+                         split_link(link_addr or cfg.link.relay_listen) if side == "robot" else None)
 
     def close() -> None:
         for d in (watched, token, pong):

@@ -236,7 +236,7 @@ def main(cfg, robot_ns: str, base_ns: str, setup: bool = False) -> int:
     from shared.logs import setup_logging
     from services.runtime import stop_event
 
-    setup_logging("link", cfg["runtime"]["log_level"])
+    setup_logging("link", cfg.runtime.log_level)
     if os.geteuid() != 0:
         log.error("airint link tun needs root (network namespaces and TUN devices)")
         return 2
@@ -246,9 +246,9 @@ def main(cfg, robot_ns: str, base_ns: str, setup: bool = False) -> int:
         tag = robot_ns.removeprefix("airint-r-")
         pair = NetnsPair(tag)
         robot_ns, base_ns = pair.robot, pair.base
-    control = LinkControl(settings_from_config(cfg), seed=cfg["link"]["seed"])
+    control = LinkControl(settings_from_config(cfg), seed=cfg.link.seed)
     fwd = TunForwarder(control, robot_ns, base_ns)
-    server = serve_control(control, *split_hostport(cfg["link"]["control"]))
+    server = serve_control(control, *split_hostport(cfg.link.control))
     log.info("tun forwarder %s (%s) <-> %s (%s): %s", robot_ns, ROBOT_IP, base_ns, BASE_IP, describe(control.settings))
     try:
         while not stop.wait(0.5):

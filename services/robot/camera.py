@@ -31,29 +31,29 @@ def decode_frame(payload: bytes) -> tuple[Frame, np.ndarray]:
 def main(cfg, replay_factory=None) -> int:
     log = start_service("camera", cfg, uses_torch=False)
     stop = stop_event()
-    cam, robot, keys = cfg["camera"], cfg["bus"]["robot_id"], Keys(cfg["bus"]["prefix"])
-    period = 1.0 / cam["fps"] if cam["fps"] > 0 else 0.0
+    cam, robot, keys = cfg.camera, cfg.bus.robot_id, Keys(cfg.bus.prefix)
+    period = 1.0 / cam.fps if cam.fps > 0 else 0.0
     try:
-        source = frames(cam["source"], cam["loop"], replay_factory)
+        source = frames(cam.source, cam.loop, replay_factory)
         first = next(source, None)  # open errors surface here, before the session
     except SourceError as e:
         log.error("%s", e)
         return 2
     if first is None:
-        log.error("source %s gave no frame", cam["source"])
+        log.error("source %s gave no frame", cam.source)
         return 2
-    with open_session(cfg["zenoh"]) as session:
+    with open_session(cfg.zenoh) as session:
         publisher = declare_publisher(session, keys.frame(robot), "frame")
         token = session.liveliness().declare_token(keys.alive(robot, "camera"))
-        status = StatusReporter(session, keys, robot, "camera", cfg["runtime"]["status_period_s"])
+        status = StatusReporter(session, keys, robot, "camera", cfg.runtime.status_period_s)
         meter = RateMeter()
-        log.info("publishing %s at %.1f fps on %s", cam["source"], cam["fps"], keys.frame(robot))
+        log.info("publishing %s at %.1f fps on %s", cam.source, cam.fps, keys.frame(robot))
         seq, img, next_t = 0, first, time.monotonic()
         while img is not None and not stop.is_set():
-            if cam["width"] and cam["height"] and img.shape[:2] != (cam["height"], cam["width"]):
-                img = cv2.resize(img, (cam["width"], cam["height"]), interpolation=cv2.INTER_AREA)
+            if cam.width and cam.height and img.shape[:2] != (cam.height, cam.width):
+                img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
             h, w = img.shape[:2]
-            publisher.put(Frame(robot, seq, time.time(), encode_jpeg(img, cam["jpeg_quality"]), w, h).encode())
+            publisher.put(Frame(robot, seq, time.time(), encode_jpeg(img, cam.jpeg_quality), w, h).encode())
             meter.tick()
             status.maybe_publish(meter.rate(), {"frames_published": seq + 1})
             seq += 1

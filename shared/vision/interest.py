@@ -30,12 +30,12 @@ class InterestScorer:
 
     @classmethod
     def from_config(cls, cfg) -> "InterestScorer":
-        b, m = cfg["backbone"], cfg["memory"]
-        backbone = Backbone(b["weights"], b["input_size"], b["keep_aspect"], b["layer"])
+        b, m = cfg.backbone, cfg.memory
+        backbone = Backbone(b.weights, b.input_size, b.keep_aspect, b.layer)
         c, h, w = backbone.feature_shape()
-        memory = VisualMemory(m["size"], c, h, w, gamma_w=m["gamma_w"], gamma_v=m["gamma_v"], seed=m["seed"],
-                              init_std=m["init_std"])
-        return cls(backbone, memory, cfg["filter"]["smoothing"])
+        memory = VisualMemory(m.size, c, h, w, gamma_w=m.gamma_w, gamma_v=m.gamma_v, seed=m.seed,
+                              init_std=m.init_std)
+        return cls(backbone, memory, cfg.filter.smoothing)
 
     def score(self, bgr: np.ndarray) -> ScoredFrame:
         """Read (how novel is it?) then write (remember it), as the online method does."""

@@ -10,21 +10,24 @@ import collections
 import json
 import threading
 import time
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import zenoh
 
 from shared.wire.qos import QOS
 
+if TYPE_CHECKING:
+    from shared.config import ZenohSection
 
-def zenoh_config(zcfg: dict[str, Any], mode: str | None = None, connect: Sequence[str] | None = None,
+
+def zenoh_config(zcfg: ZenohSection, mode: str | None = None, connect: Sequence[str] | None = None,
                  listen: Sequence[str] | None = None) -> zenoh.Config:
     """A zenoh.Config from our ``[zenoh]`` section; explicit arguments win over it."""
-    mode = mode or zcfg["mode"]
+    mode = mode or zcfg.mode
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
-    connect = list(zcfg["connect"] if connect is None else connect)
-    listen = list(zcfg["listen"] if listen is None else listen)
+    connect = list(zcfg.connect if connect is None else connect)
+    listen = list(zcfg.listen if listen is None else listen)
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
@@ -32,19 +35,19 @@ def zenoh_config(zcfg: dict[str, Any], mode: str | None = None, connect: Sequenc
     # Multicast scouting would let any zenoh node on the LAN join; we only go where told.
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/delay", "0")  # otherwise a router's open() waits 0.5 s
-    conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(zcfg["shared_memory"])))
-    conf.insert_json5("transport/link/tx/lease", str(int(zcfg["lease_ms"])))
-    conf.insert_json5("transport/link/tx/keep_alive", str(int(zcfg["keep_alive"])))
-    retry = {"period_init_ms": int(zcfg["connect_retry_ms"]), "period_max_ms": int(zcfg["connect_retry_ms"]),
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(zcfg.shared_memory)))
+    conf.insert_json5("transport/link/tx/lease", str(int(zcfg.lease_ms)))
+    conf.insert_json5("transport/link/tx/keep_alive", str(int(zcfg.keep_alive)))
+    retry = {"period_init_ms": int(zcfg.connect_retry_ms), "period_max_ms": int(zcfg.connect_retry_ms),
              "period_increase_factor": 1.0}
     conf.insert_json5("connect/retry", json.dumps(retry))
-    conf.insert_json5("connect/timeout_ms", str(int(zcfg["connect_timeout_ms"])))
+    conf.insert_json5("connect/timeout_ms", str(int(zcfg.connect_timeout_ms)))
     # A client must not die because its router is not up yet: services start in any order.
     conf.insert_json5("connect/exit_on_failure", "false")
     return conf
 
 
-def open_session(zcfg: dict[str, Any], **overrides) -> zenoh.Session:
+def open_session(zcfg: ZenohSection, **overrides) -> zenoh.Session:
     """Open a session (close it: non-daemon zenoh threads otherwise hang interpreter exit)."""
     return zenoh.open(zenoh_config(zcfg, **overrides))
 
