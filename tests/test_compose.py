@@ -157,6 +157,17 @@ def test_dockerfile_matches_the_pins():
     assert "airint fetch-weights" in text
 
 
+def test_the_image_holds_every_package_the_airint_command_imports():
+    """The image copies each top-level package it installs; one left out (cli/ after the layout
+    change) would make every container's `airint` fail at import, and no Docker engine runs here."""
+    import tomllib
+
+    copied = {line.split()[1] for line in (REPO / "Dockerfile").read_text().splitlines() if line.startswith("COPY ")}
+    include = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    needed = {pkg.rstrip("*") for pkg in include} - {"research"}   # the probes are not part of the image
+    assert needed <= copied, f"Dockerfile does not COPY {sorted(needed - copied)}"
+
+
 def test_the_ui_link_panel_reaches_a_link_control_api():
     ui = SERVICES["ui"]
     targets = [ui["command"][i + 1] for i, w in enumerate(ui["command"]) if w == "--link-control"]
