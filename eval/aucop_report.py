@@ -5,8 +5,7 @@ The i-th ``--ground-truth`` file (one interesting frame index a line) pairs with
 AUC-OP per sequence and the mean over sequences for each delta, and can draw the mean
 online-precision curves (``--plot``).  The metric itself lives in :mod:`eval.aucop`.
 
-The project CLI calls :func:`add_arguments` on the ``eval aucop`` subparser and
-:func:`run` with the parsed namespace.
+Its flags are ``cli/args.py``'s ``eval_aucop``; the CLI calls :func:`run` with the parsed namespace.
 """
 from __future__ import annotations
 
@@ -16,11 +15,11 @@ import sys
 import warnings
 from pathlib import Path
 
-from eval.aucop import DEFAULT_DELTAS, MissingFramesWarning, evaluate_dataset
+from eval.aucop import MissingFramesWarning, evaluate_dataset
 
 PROG = "airint eval aucop"
 
-__all__ = ["add_arguments", "run", "format_table", "write_plot"]
+__all__ = ["run", "format_table", "write_plot"]  # its flags: cli/args.py eval_aucop
 
 
 # --------------------------------------------------------------------------- arguments

@@ -17,7 +17,6 @@ through pycocotools on the eval splits, per novel class and mean; base AP before
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import logging

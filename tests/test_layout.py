@@ -94,13 +94,9 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
-def _is_package_init_edge(a: str, b: str) -> bool:
-    # ``from shared import x`` makes the package appear; a package's own __init__ is not a dependency
-    return b in {"shared", "services", "eval", "cli", "training", "benchmarks", "research"}
-
-
 def test_there_is_no_import_cycle():
-    graph = {m: {d for d in deps if not _is_package_init_edge(m, d)} for m, deps in import_graph().items()}
+    # ``from shared import x`` also names the package; a top-level package's __init__ is no dependency
+    graph = {m: deps - set(PACKAGES) for m, deps in import_graph().items()}
     assert cycles(graph) == []
 
 

@@ -15,14 +15,12 @@ classes' photos").
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
 import math
 import os
 import random
-import sys
 import time
 from pathlib import Path
 

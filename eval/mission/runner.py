@@ -28,7 +28,6 @@ plots and ``summary.md``.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging

@@ -1,9 +1,8 @@
 """``airint replay export``: write a mission replay (frames or video, COCO boxes, ground truth).
 
-Why a file of its own: the replay flags (--dataset/--seed/--size/--boring/--interesting/
---max-images/--splits) are shared by every command that consumes a replay (camera, eval), so
-they live in :func:`add_replay_arguments` / :func:`replay_from_args`; ``cli/main.py`` wires
-:func:`add_arguments` and :func:`run` into the ``airint`` parser.
+Its flags (--out, --dataset/--seed/--size/--boring/--interesting/--max-images/--splits, --video)
+are ``cli/args.py``'s ``replay_export``; :func:`replay_from_args` turns them into the replay and
+:func:`run` writes it.
 """
 from __future__ import annotations
 
