@@ -1,5 +1,5 @@
 # The README's two commands are `make run` and `make test`; both set up first (idempotent).
-.PHONY: setup run test bench clean base-model
+.PHONY: setup run test bench clean base-model base-model-fpn
 
 setup:
 	@bash scripts/setup.sh
@@ -22,3 +22,9 @@ clean:
 base-model: setup
 	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --iters 2400 --batch 4 --optimizer adamw --lr 0.001 --reduce pca --threads 2 --out var/base-stage1.pt --card var/base-stage1.md
 	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --init var/base-stage1.pt --tune-from 14 --schedule cosine --iters 1500 --batch 4 --lr 0.0001 --threads 2
+
+# The multi-scale candidate (models/base/aquarium-mnv2-fpn.pt + aquarium-mnv2-fpn.md): a feature pyramid over the
+# frozen ImageNet strides 8/16/32, aspect kept, trained on cached maps (~10 min caching + ~40 min on 2 CPU threads).
+# Interrupted? Run it again with RESUME=--resume: it continues from models/base/aquarium-mnv2-fpn.pt.resume.
+base-model-fpn: setup
+	mkdir -p var && OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --neck fpn --input-size 448 --scales 384 448 512 --iters 1500 --batch 4 --optimizer adamw --lr 0.001 --schedule cosine --threads 2 --out models/base/aquarium-mnv2-fpn.pt --card models/base/aquarium-mnv2-fpn.md --log-file var/base-model-fpn.log $(RESUME)

@@ -37,7 +37,22 @@ def train_base(p: argparse.ArgumentParser) -> None:
                         "their weights go into the checkpoint. 0 = the ImageNet features stay frozen")
     p.add_argument("--schedule", choices=("step", "cosine"), default="step",
                    help="lr schedule: warm-up then x0.1 at 70 %% and 90 %% (step), or a short warm-up and a cosine decay")
-    p.add_argument("--input-size", type=int, default=320, help="square input size in pixels")
+    p.add_argument("--input-size", type=int, default=320,
+                   help="square input size in pixels (--neck fpn: the short side; 448 keeps the small animals)")
+    p.add_argument("--neck", choices=("single", "fpn"), default="single",
+                   help="single: one stride-16 map through a 1x1 reduction (the two-stage recipe below); fpn: a "
+                        "feature pyramid over the frozen strides 8/16/32, aspect kept, trained on cached maps")
+    p.add_argument("--max-size", type=int, default=0,
+                   help="--neck fpn: longest side in pixels (0 = 4/3 of --input-size)")
+    p.add_argument("--fpn-channels", type=int, default=128, help="--neck fpn: channels of every pyramid level")
+    p.add_argument("--scales", type=int, nargs="+", default=None, metavar="SHORT_SIDE",
+                   help="--neck fpn: short sides the training copies are cached at (scale jitter; default --input-size)")
+    p.add_argument("--color-jitter", type=float, default=0.2,
+                   help="--neck fpn: brightness/contrast/saturation jitter of every cached copy but the first (0 = off)")
+    p.add_argument("--checkpoint-every", type=int, default=100,
+                   help="--neck fpn: save the run's state every this many iterations (OUT.resume)")
+    p.add_argument("--resume", action="store_true",
+                   help="--neck fpn: continue the interrupted run saved in OUT.resume (same flags)")
     p.add_argument("--novel-capacity", type=int, default=10, help="unused slots of the last layer for novel classes (it grows beyond)")
     p.add_argument("--max-images", type=int, default=0, help="0 = all (smoke runs: a few)")
     p.add_argument("--seed", type=int, default=0, help="random seed")

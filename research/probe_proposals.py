@@ -23,7 +23,7 @@ from torchvision.ops import box_iou
 
 from shared.detection.boxes import ON_INSTANCE_IOU
 from shared.detection.data import load_split, read_bgr, transformed_input
-from shared.detection.model import imagenet_rgb_tensor, load_checkpoint, set_test_proposals
+from shared.detection.model import feature_maps, imagenet_rgb_tensor, load_checkpoint, set_test_proposals
 from shared.paths import aquarium_dir, base_checkpoint
 
 
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     with torch.inference_mode():
         for im in photos:
             x, gt, _ = transformed_input(model, read_bgr(im.path), np.asarray(im.boxes, np.float32))
-            fm = {"0": model.backbone(x)}
+            fm = feature_maps(model, x)
             il = ImageList(x, [tuple(x.shape[-2:])])
             for n in args.proposals:
                 set_test_proposals(model, n)

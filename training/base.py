@@ -96,6 +96,24 @@ def round_to_stored_precision(model, dtype=torch.float16) -> None:
                 v.copy_(v.to(dtype).to(v.dtype))
 
 
+def lr_schedule(args):
+    """``lr_at(iteration)``: a linear warm-up then x0.1 at 70 % and 90 % (step), or a short warm-up
+    and a cosine decay (cosine)."""
+    warm = min(200, args.iters // 10)
+    steps = (int(args.iters * 0.7), int(args.iters * 0.9))
+
+    def lr_at(it):
+        if args.schedule == "cosine":
+            w = min(50, max(1, args.iters // 10))
+            return args.lr * ((it + 1) / w if it < w else 0.5 * (1 + math.cos(math.pi * it / args.iters)))
+        f = 0.1 ** sum(it >= s for s in steps)
+        if it < warm:
+            f *= 0.001 + (1 - 0.001) * it / warm
+        return args.lr * f
+
+    return lr_at
+
+
 def train(args) -> dict:
     torch.set_num_threads(max(1, args.threads))
     torch.manual_seed(args.seed)
@@ -109,6 +127,18 @@ def train(args) -> dict:
         train_imgs = train_imgs[: args.max_images]
     if not train_imgs:
         raise SystemExit(f"no training photos in {dataset} ({args.train_splits}) with --other-images {args.other_images}")
+    if args.neck == "fpn":
+        if args.init or args.tune_from or args.reduce != "pca" or args.joint:
+            raise SystemExit("--neck fpn trains in one stage on the frozen ImageNet maps: no --init, --tune-from, "
+                             "--reduce or --joint")
+        from training.fpn import train_fpn
+
+        model, result = train_fpn(args, base, dataset, train_imgs, lr_schedule(args), log_file)
+        round_to_stored_precision(model)
+        result.update(_run_facts(args, base, dataset, train_imgs, all_names))
+        return finish(model, result, args, dataset, base, log_file)
+    if args.resume or args.scales:
+        raise SystemExit("--resume and --scales are for --neck fpn")
     if args.tune_from and not args.init:
         raise SystemExit("--tune-from is a second stage: give the first stage's checkpoint with --init")
     if args.init:
@@ -156,18 +186,7 @@ def train(args) -> dict:
         opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=1e-4)
     else:
         opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
-    warm = min(200, args.iters // 10)
-    steps = (int(args.iters * 0.7), int(args.iters * 0.9))
-
-    def lr_at(it):
-        if args.schedule == "cosine":  # the second stage: a short warm-up, then a cosine decay
-            w = min(50, max(1, args.iters // 10))
-            return args.lr * ((it + 1) / w if it < w else 0.5 * (1 + math.cos(math.pi * it / args.iters)))
-        f = 0.1 ** sum(it >= s for s in steps)
-        if it < warm:
-            f *= 0.001 + (1 - 0.001) * it / warm
-        return args.lr * f
-
+    lr_at = lr_schedule(args)
     model.train()
     features.eval()
     S = cfg.input_size
@@ -210,14 +229,12 @@ def train(args) -> dict:
     model.eval()
     round_to_stored_precision(model)  # evaluate and hash exactly what the checkpoint holds
 
-    result = {"base_classes": base, "dataset": str(dataset), "train_images": len(train_imgs),
-              "train_boxes": int(sum(len(i.labels) for i in train_imgs)), "iters": args.iters, "batch": args.batch,
+    result = {**_run_facts(args, base, dataset, train_imgs, all_names), "iters": args.iters, "batch": args.batch,
               "lr": args.lr, "optimizer": args.optimizer,
               "joint": bool(args.joint), "reduce": args.reduce,
-              "pca_variance_kept": None if pca_kept is None else round(pca_kept, 3), "input_size": S, "seed": args.seed, "threads": args.threads,
+              "pca_variance_kept": None if pca_kept is None else round(pca_kept, 3), "input_size": S,
               "cache_seconds": round(t_cache, 1), "train_seconds": round(t_train, 1), "final_loss": ema,
-              "schedule": args.schedule, "tune_from": args.tune_from,
-              "other_images": args.other_images, "other_classes": sorted(set(all_names) - set(base))}
+              "schedule": args.schedule, "tune_from": args.tune_from}
     if args.init:
         # the first stage's record, so the card and the checkpoint describe the whole recipe
         result["stage1"] = {k: v for k, v in getattr(model, "meta", {}).items() if k != "stage1"}
@@ -227,6 +244,18 @@ def train(args) -> dict:
         if result["stage1"].get("other_images", "background") != args.other_images:
             log.warning("the first stage ran with --other-images %s, this one with %s",
                         result["stage1"].get("other_images", "background"), args.other_images)
+    return finish(model, result, args, dataset, base, log_file)
+
+
+def _run_facts(args, base, dataset, train_imgs, all_names) -> dict:
+    """What every run records of its data and machine, whichever detector it trains."""
+    return {"base_classes": base, "dataset": str(dataset), "train_images": len(train_imgs),
+            "train_boxes": int(sum(len(i.labels) for i in train_imgs)), "seed": args.seed, "threads": args.threads,
+            "other_images": args.other_images, "other_classes": sorted(set(all_names) - set(base))}
+
+
+def finish(model, result: dict, args, dataset, base, log_file) -> dict:
+    """Base AP on the eval splits, then the checkpoint and its model card."""
     if not args.no_eval:
         eval_imgs, _ = load_split(dataset, args.eval_splits.split(","), keep=base)
         if args.max_images:
@@ -249,6 +278,11 @@ def train(args) -> dict:
 
 def stage_command(r: dict) -> str:
     drop = " --other-images drop" if r.get("other_images") == "drop" else ""
+    if r.get("neck") == "fpn":
+        return (f"airint train-base --neck fpn --input-size {r['input_size']} --max-size {r['max_size']} "
+                f"--fpn-channels {r['fpn_channels']} --scales {' '.join(map(str, r['scales']))} "
+                f"--color-jitter {r['color_jitter']} --iters {r['iters']} --batch {r['batch']} "
+                f"--optimizer {r['optimizer']} --lr {r['lr']} --schedule {r['schedule']}{drop} --threads {r['threads']}")
     if r.get("tune_from"):
         return (f"airint train-base --init STAGE1.pt --tune-from {r['tune_from']} --schedule {r['schedule']} "
                 f"--iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']}{drop} "
@@ -291,6 +325,15 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
             reproduce = f"`make base-model` (= {reproduce})"
         frozen_text = (f"(blocks 0-{r['tune_from'] - 1} frozen, not in this file: fetched at setup by `make setup`; "
                        f"blocks {r['tune_from']}-18 tuned)")
+    elif r.get("neck") == "fpn":
+        schedule_text = (f"{r['iters']} iterations, batch {r['batch']} photos, {'AdamW' if r['optimizer'] == 'adamw' else 'SGD'} "
+                         f"lr {r['lr']} ({r['schedule']} schedule), weight decay 1e-4; the frozen maps of\n"
+                         f"  {r['cache_copies']} training copies cached ({r['cache_seconds']} s: short sides {r['scales']}, each "
+                         f"plain and mirrored, all but the first colour-jittered by {r['color_jitter']}),\n"
+                         f"  training {r['train_seconds']} s on {r['threads']} CPU thread(s)"
+                         f"{' (resumed at iteration %d)' % r['resumed_at'] if r.get('resumed_at') else ''}. Seed {r['seed']}.")
+        reproduce = f"`{stage_command(r)}`"
+        frozen_text = "(frozen, not in this file: fetched at setup by `make setup`)"
     else:
         schedule_text = frozen_stage_text(r)
         reproduce = f"`{stage_command(r)}`"
@@ -304,13 +347,22 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
     else:
         other_text = f"Boxes of every other class ({others}) were removed; their images stay as background."
     rows = "\n".join(f"| {c} | {v['AP']:.1f} | {v['AP50']:.1f} |" for c, v in ap.get("per_class", {}).items())
-    text = f"""# Base detector: `{ckpt.name}`
-
-Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
+    if r.get("neck") == "fpn":
+        arch = f"""Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
+{frozen_text}: the outputs of blocks 6, 13 and 17 (strides 8, 16, 32) feed a feature pyramid
+({r['fpn_channels']} channels, plus a max-pooled level), an RPN with one anchor size a level (16, 32, 64, 128) x ratios
+{list(DetectorConfig().aspect_ratios)}, RoIs pooled from the level their size fits, a two-layer box head (512-d) and
+TFA's cosine last layer (scale 20) with slots for background, the base classes and {args.novel_capacity} novel slots.
+Input: short side {r['input_size']} px, long side at most {r['max_size']} (aspect kept)."""
+    else:
+        arch = f"""Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
 {frozen_text}{skip_text}, a 1x1 conv to 256, an RPN
 (anchors {list(DetectorConfig().anchor_sizes)} x ratios {list(DetectorConfig().aspect_ratios)} on the stride-{DetectorConfig().backbone_stride} map; the last MobileNetV2 stage dilated),
 a two-layer box head (512-d) and TFA's cosine last layer (scale 20) with slots for background,
-the base classes and {args.novel_capacity} novel slots. Input {r['input_size']}x{r['input_size']} (square resize).
+the base classes and {args.novel_capacity} novel slots. Input {r['input_size']}x{r['input_size']} (square resize)."""
+    text = f"""# Base detector: `{ckpt.name}`
+
+{arch}
 Stored in fp16; loaded as fp32 by `shared.detection.model.load_checkpoint`.
 
 - **Data**: `{Path(r['dataset']).name}` (Roboflow Aquarium Combined, CC BY 4.0, downscaled to 512 px),

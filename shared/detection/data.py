@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torchvision.models.detection.image_list import ImageList
 
-from shared.detection.model import imagenet_rgb_tensor, last_layer, read_bgr
+from shared.detection.model import feature_maps, imagenet_rgb_tensor, last_layer, read_bgr
 from shared.data.datasets import load_dataset
 
 
@@ -103,19 +103,41 @@ def image_with(img: LabelledImage, keep: Iterable[str]) -> LabelledImage:
 # Backbone-feature cache (base training: the ImageNet features are frozen)
 # ---------------------------------------------------------------------------------------------
 @torch.inference_mode()
-def transformed_input(model, bgr: np.ndarray, boxes: np.ndarray | None = None, flip: bool = False):
-    """The model's own transform of one image: (normalised tensor (1,3,S,S), boxes in S-pixels, orig hw)."""
+def transformed_sample(model, bgr: np.ndarray, boxes: np.ndarray | None = None, flip: bool = False,
+                       short_side: int | None = None) -> tuple[ImageList, torch.Tensor | None]:
+    """The model's own transform of one image: the ImageList it runs on (normalised, padded tensor
+    and the size before padding) and ``boxes`` (xyxy, the image's pixels) in its pixels.
+
+    ``flip`` mirrors the image first; ``short_side`` (aspect-keeping models only) resizes to that
+    short side instead of the model's, its long-side limit scaled alike: base training's scale jitter.
+    """
     if flip:
         bgr = bgr[:, ::-1]
         if boxes is not None and len(boxes):
             w = bgr.shape[1]
-            boxes = boxes.copy()
+            boxes = np.array(boxes, np.float32)
             boxes[:, [0, 2]] = w - boxes[:, [2, 0]]
     t = imagenet_rgb_tensor(bgr)
     tgt = None if boxes is None else [{"boxes": torch.as_tensor(boxes, dtype=torch.float32).reshape(-1, 4),
                                         "labels": torch.zeros(len(boxes), dtype=torch.int64)}]
-    il, tgt = model.transform([t], tgt)
-    return il.tensors, (None if tgt is None else tgt[0]["boxes"]), tuple(bgr.shape[:2])
+    tr = model.transform
+    saved = tr.min_size, tr.max_size
+    if short_side:
+        cfg = model.config
+        if not cfg.max_size:
+            raise ValueError("short_side needs a model that keeps the aspect (max_size > 0)")
+        tr.min_size, tr.max_size = (int(short_side),), int(round(cfg.max_size * short_side / cfg.input_size))
+    try:
+        il, tgt = tr([t], tgt)
+    finally:
+        tr.min_size, tr.max_size = saved
+    return il, (None if tgt is None else tgt[0]["boxes"])
+
+
+def transformed_input(model, bgr: np.ndarray, boxes: np.ndarray | None = None, flip: bool = False):
+    """:func:`transformed_sample` as (normalised tensor (1, 3, H, W), boxes in its pixels, original (h, w))."""
+    il, boxes = transformed_sample(model, bgr, boxes, flip)
+    return il.tensors, boxes, tuple(bgr.shape[:2])
 
 
 def dummy_image_list(batch: int, size: int) -> ImageList:
@@ -131,28 +153,30 @@ class EvalCache:
     proposals: list[torch.Tensor]     # per image (P, 4) in transformed pixels
     features: list[torch.Tensor]      # per image (P, D) box-head outputs
     orig_sizes: list[tuple[int, int]]
-    size: int
+    sizes: list[tuple[int, int]]      # per image (h, w) after the model's transform
 
 
 @torch.inference_mode()
 def build_eval_cache(model, images: Sequence[LabelledImage], progress: bool = True) -> EvalCache:
     model.eval()
     bar = ProgressBar(len(images), "eval cache") if progress else None
-    props, feats, sizes = [], [], []
+    props, feats, sizes, in_sizes = [], [], [], []
     for im in images:
-        x, _, hw = transformed_input(model, read_bgr(im.path))
-        fm = {"0": model.backbone(x)}
-        il = ImageList(x, [tuple(x.shape[-2:])])
+        bgr = read_bgr(im.path)
+        il, _ = transformed_sample(model, bgr)
+        hw = tuple(bgr.shape[:2])
+        fm = feature_maps(model, il.tensors)
         p, _ = model.rpn(il, fm)
         bf = model.roi_heads.box_head(model.roi_heads.box_roi_pool(fm, p, il.image_sizes))
         props.append(p[0])
         feats.append(bf)
         sizes.append(hw)
+        in_sizes.append(il.image_sizes[0])
         if bar:
             bar.update()
     if bar:
         bar.close()
-    return EvalCache(props, feats, sizes, model.config.input_size)
+    return EvalCache(props, feats, sizes, in_sizes)
 
 
 @torch.inference_mode()
@@ -161,12 +185,11 @@ def predict_from_cache(model, cache: EvalCache, predictor=None) -> list[dict]:
     predictor = predictor or last_layer(model)
     rh = model.roi_heads
     out = []
-    S = cache.size
-    for p, f, hw in zip(cache.proposals, cache.features, cache.orig_sizes):
+    for p, f, hw, size in zip(cache.proposals, cache.features, cache.orig_sizes, cache.sizes):
         logits, deltas = predictor(f)
-        boxes, scores, labels = rh.postprocess_detections(logits, deltas, [p], [(S, S)])
+        boxes, scores, labels = rh.postprocess_detections(logits, deltas, [p], [size])
         det = [{"boxes": boxes[0], "scores": scores[0], "labels": labels[0]}]
-        det = model.transform.postprocess(det, [(S, S)], [hw])[0]
+        det = model.transform.postprocess(det, [size], [hw])[0]
         out.append(det)
     return out
 

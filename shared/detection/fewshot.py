@@ -23,7 +23,7 @@ from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.roi_heads import fastrcnn_loss
 from torchvision.ops import box_iou
 
-from shared.detection.model import CosineBoxPredictor, imagenet_rgb_tensor, last_layer
+from shared.detection.model import CosineBoxPredictor, feature_maps, imagenet_rgb_tensor, last_layer
 
 FG_IOU = 0.5
 
@@ -66,7 +66,7 @@ def frozen_forward(model, bgr: np.ndarray, boxes: np.ndarray | None = None, n_pr
         tgt = [{"boxes": torch.as_tensor(np.asarray(boxes, np.float32)).reshape(-1, 4),
                 "labels": torch.zeros(len(boxes), dtype=torch.int64)}]
     il, tgt = model.transform([t], tgt)
-    fm = {"0": model.backbone(il.tensors)}
+    fm = feature_maps(model, il.tensors)
     rpn = model.rpn
     saved = dict(rpn._pre_nms_top_n), dict(rpn._post_nms_top_n)
     if n_proposals:

@@ -12,6 +12,12 @@ Parts, each a module you can swap (torchvision's ``FasterRCNN(backbone, box_pred
 * ``model.roi_heads.box_predictor`` - :class:`CosineBoxPredictor`, TFA's last layer: scaled cosine
   classifier (scale 20) + class-specific box regression. The only part fine-tuning trains.
 
+With ``DetectorConfig(neck="fpn")`` the backbone is :class:`FPNBackbone` instead: the frozen
+ImageNet blocks' stride-8/16/32 outputs (:data:`FPN_TAPS`) through a trained feature pyramid
+(``model.backbone.fpn``), RoIs pooled from the level that fits their size, and with ``max_size``
+the input keeps its aspect (short side ``input_size``): the multi-scale base detector of the
+detector issue (docs/detector.md).
+
 "Freeze all but the last layer" is :func:`freeze_all_but_last_layer` - one line.
 
 Slots of the last layer: ``0`` background, ``1..B`` base classes, then a novel capacity (default
@@ -25,9 +31,10 @@ from __future__ import annotations
 
 import hashlib
 import io
-from dataclasses import dataclass, field
+from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import ClassVar, Sequence
 
 import cv2
 import numpy as np
@@ -39,6 +46,7 @@ from torchvision.models.detection.faster_rcnn import TwoMLPHead
 from torchvision.models.detection.rpn import AnchorGenerator
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops.feature_pyramid_network import FeaturePyramidNetwork, LastLevelMaxPool
 
 from shared.vision.weights import load_imagenet_features
 
@@ -67,9 +75,17 @@ class DetectorConfig:
     box_detections_per_img: int = 50
     box_batch_size_per_image: int = 128
     cosine_scale: float = 20.0
+    neck: str = "single"               # "single": one map (1x1-reduced); "fpn": a pyramid over strides 8/16/32
+    fpn_channels: int = 128            # neck "fpn": channels of every pyramid level
+    max_size: int = 0                  # 0: square input_size x input_size; > 0: short side input_size, long <= max_size
+
+    # Fields added after the first checkpoints, with the values that build the model those had: they
+    # are left out of to_dict() (so of the model id) at those values, and older models keep their id.
+    LATER_FIELDS: ClassVar[dict] = {"neck": "single", "fpn_channels": 128, "max_size": 0}
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()
+                if k not in self.LATER_FIELDS or v != self.LATER_FIELDS[k]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "DetectorConfig":
@@ -135,6 +151,49 @@ def run_blocks(features: nn.Sequential, x: torch.Tensor, start: int, stop: int,
 def feature_channels(features: nn.Module) -> int:
     with torch.no_grad():
         return int(features.eval()(torch.zeros(1, 3, 64, 64)).shape[1])
+
+
+#: MobileNetV2 blocks whose outputs the pyramid reads: strides 8, 16, 32 (32, 96, 320 channels).
+FPN_TAPS = {6: "0", 13: "1", 17: "2"}
+
+
+class FPNBackbone(nn.Module):
+    """Frozen ImageNet MobileNetV2 blocks 0-17 tapped at :data:`FPN_TAPS`, + a trained FPN neck.
+
+    ``features`` keeps all 19 blocks so the ImageNet weights load by their keys (block 18, the
+    1280-channel head, is not run). :meth:`taps` is the frozen part (base training caches it),
+    ``fpn`` the trained part; the output has the levels ``"0"``, ``"1"``, ``"2"`` and ``"pool"``.
+    """
+
+    def __init__(self, features: nn.Sequential, out_channels: int = 128):
+        super().__init__()
+        self.features = features
+        with torch.no_grad():
+            chans = [m.shape[1] for m in self._taps(features.eval(), torch.zeros(1, 3, 64, 64)).values()]
+        self.fpn = FeaturePyramidNetwork(chans, out_channels, extra_blocks=LastLevelMaxPool())
+        self.out_channels = out_channels
+
+    @staticmethod
+    def _taps(features: nn.Sequential, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
+        out: OrderedDict[str, torch.Tensor] = OrderedDict()
+        for i in range(max(FPN_TAPS) + 1):
+            x = features[i](x)
+            if i in FPN_TAPS:
+                out[FPN_TAPS[i]] = x
+        return out
+
+    def taps(self, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
+        """The frozen ImageNet maps the pyramid reads (what base training caches)."""
+        return self._taps(self.features, x)
+
+    def forward(self, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
+        return self.fpn(self.taps(x))
+
+
+def feature_maps(model: FasterRCNN, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The backbone's maps by level name, for one neck or the other (``{"0": map}`` for one map)."""
+    out = model.backbone(x)
+    return out if isinstance(out, dict) else {"0": out}
 
 
 class ReducedBackbone(nn.Module):
@@ -301,6 +360,10 @@ def build_detector(class_names: Sequence[str], novel_capacity: int = 10, config:
         plain = nn.Sequential(*features.children())
         plain.dilated_stride16 = features.dilated_stride16
         features = plain
+    if cfg.neck == "fpn":
+        return _build_fpn_detector(class_names, novel_capacity, cfg, features)
+    if cfg.neck != "single":
+        raise ValueError(f"neck must be 'single' or 'fpn', got {cfg.neck!r}")
     if cfg.backbone_stride == 16:
         features = dilate_last_stage(features)
     elif cfg.backbone_stride != 32:
@@ -323,11 +386,49 @@ def build_detector(class_names: Sequence[str], novel_capacity: int = 10, config:
         rpn_pre_nms_top_n_test=cfg.rpn_pre_nms_test, rpn_post_nms_top_n_test=cfg.rpn_post_nms_test,
         box_score_thresh=cfg.box_score_thresh, box_detections_per_img=cfg.box_detections_per_img,
         box_batch_size_per_image=cfg.box_batch_size_per_image)
-    # square input of input_size x input_size (boxes are mapped back per axis by postprocess)
-    model.transform = GeneralizedRCNNTransform(cfg.input_size, cfg.input_size, [0.485, 0.456, 0.406],
-                                               [0.229, 0.224, 0.225], fixed_size=(cfg.input_size, cfg.input_size))
+    return _finish_detector(model, cfg)
+
+
+def _finish_detector(model: FasterRCNN, cfg: DetectorConfig) -> FasterRCNN:
+    if cfg.max_size:  # short side input_size, long side at most max_size, padded to a multiple of 32
+        if cfg.max_size < cfg.input_size:
+            raise ValueError(f"max_size {cfg.max_size} is below input_size {cfg.input_size}")
+        model.transform = GeneralizedRCNNTransform(cfg.input_size, cfg.max_size, IMAGENET_MEAN, IMAGENET_STD)
+    else:  # square input of input_size x input_size (boxes are mapped back per axis by postprocess)
+        model.transform = GeneralizedRCNNTransform(cfg.input_size, cfg.input_size, IMAGENET_MEAN, IMAGENET_STD,
+                                                   fixed_size=(cfg.input_size, cfg.input_size))
     model.config = cfg
     return model
+
+
+IMAGENET_MEAN, IMAGENET_STD = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]
+
+
+def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: DetectorConfig,
+                        features: nn.Sequential) -> FasterRCNN:
+    """The multi-scale detector: :class:`FPNBackbone`, one anchor size per pyramid level."""
+    if cfg.backbone_stride != 32 or cfg.skip_block:
+        raise ValueError("neck 'fpn' reads strides 8/16/32 itself: it needs backbone_stride 32 and skip_block 0")
+    if getattr(features, "dilated_stride16", False):
+        raise ValueError("neck 'fpn' needs undilated MobileNetV2 features")
+    levels = len(FPN_TAPS) + 1  # + the max-pooled level above stride 32
+    if len(cfg.anchor_sizes) != levels:
+        raise ValueError(f"neck 'fpn' takes one anchor size per level: {levels} sizes, got {list(cfg.anchor_sizes)}")
+    backbone = FPNBackbone(features, cfg.fpn_channels)
+    anchors = AnchorGenerator(sizes=tuple((s,) for s in cfg.anchor_sizes),
+                              aspect_ratios=(tuple(cfg.aspect_ratios),) * levels)
+    roi_pool = MultiScaleRoIAlign(featmap_names=list(FPN_TAPS.values()), output_size=cfg.roi_output_size,
+                                  sampling_ratio=2)
+    box_head = TwoMLPHead(cfg.fpn_channels * cfg.roi_output_size ** 2, cfg.representation_size)
+    predictor = CosineBoxPredictor(cfg.representation_size, class_names, novel_capacity, cfg.cosine_scale)
+    model = FasterRCNN(
+        backbone, num_classes=None, rpn_anchor_generator=anchors, box_roi_pool=roi_pool, box_head=box_head,
+        box_predictor=predictor, min_size=cfg.input_size, max_size=cfg.max_size or cfg.input_size,
+        rpn_pre_nms_top_n_train=cfg.rpn_pre_nms_train, rpn_post_nms_top_n_train=cfg.rpn_post_nms_train,
+        rpn_pre_nms_top_n_test=cfg.rpn_pre_nms_test, rpn_post_nms_top_n_test=cfg.rpn_post_nms_test,
+        box_score_thresh=cfg.box_score_thresh, box_detections_per_img=cfg.box_detections_per_img,
+        box_batch_size_per_image=cfg.box_batch_size_per_image)
+    return _finish_detector(model, cfg)
 
 
 def last_layer(model: FasterRCNN) -> CosineBoxPredictor:
@@ -417,15 +518,23 @@ def save_checkpoint(model: FasterRCNN, path: str | Path, meta: dict | None = Non
             "state": state, "meta": dict(meta or {}), "tuned_from": int(getattr(model, "tuned_from", 0))}
     buf = io.BytesIO()
     torch.save(blob, buf)
-    path.write_bytes(buf.getvalue())
+    tmp = path.with_name(path.name + ".partial")  # an interrupted save leaves no half-written checkpoint
+    tmp.write_bytes(buf.getvalue())
+    tmp.replace(path)
     return path
 
 
 def load_checkpoint(path: str | Path, backbone_weights: str | nn.Module | None = "local") -> FasterRCNN:
     """Base checkpoint + ImageNet features -> an eval-mode fp32 detector with ``model.meta``."""
-    blob = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if blob.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: checkpoint format {blob.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    try:
+        blob = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # a truncated or foreign file: torch raises several unrelated types
+        raise ValueError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    fmt = blob.get("format") if isinstance(blob, dict) else None
+    if fmt != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: checkpoint format {fmt!r}, expected {CHECKPOINT_FORMAT}")
     cfg = DetectorConfig.from_dict(blob["config"])
     slots = blob["slot_names"]
     base = [s for s in slots[1:] if s]
@@ -434,7 +543,10 @@ def load_checkpoint(path: str | Path, backbone_weights: str | nn.Module | None =
     pred.grow(len(slots) - pred.num_slots)
     pred.slot_names = list(slots)
     state = {k: v.float() if v.is_floating_point() else v for k, v in blob["state"].items()}
-    missing, unexpected = model.load_state_dict(state, strict=False)
+    try:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as e:  # same names, other shapes: another architecture's weights
+        raise ValueError(f"{path}: checkpoint does not fit its own config ({str(e).splitlines()[-1].strip()})") from None
     model.tuned_from = int(blob.get("tuned_from", 0))  # the ImageNet blocks >= it came from the file
     missing = [k for k in missing if stored_key(model, k)]
     if missing or unexpected:

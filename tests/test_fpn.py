@@ -1,0 +1,185 @@
+"""The multi-scale detector (``DetectorConfig(neck="fpn")``) and its base training route
+(``airint train-base --neck fpn``: cached frozen maps, resumable)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from shared.detection.model import (DetectorConfig, FPNBackbone, build_detector, detect, fold_batchnorm, last_layer,
+                                    load_checkpoint, model_id, save_checkpoint)
+
+FPN = DetectorConfig(neck="fpn", backbone_stride=32, skip_block=0, anchor_sizes=(16, 32, 64, 128), input_size=128,
+                     max_size=192, fpn_channels=32, representation_size=64, box_score_thresh=0.0)
+
+
+def _photo(h=120, w=160, seed=0):
+    rng = np.random.default_rng(seed)
+    img = (rng.random((h, w, 3)) * 60).astype(np.uint8)
+    img[30:80, 40:110] = (200, 120, 40)
+    return img
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_older_configs_keep_their_model_id_fields():
+    """The fields added with the pyramid are hashed only when they differ from the old architecture."""
+    assert not {"neck", "fpn_channels", "max_size"} & DetectorConfig().to_dict().keys()
+    assert {"neck", "fpn_channels", "max_size"} <= FPN.to_dict().keys()
+    assert DetectorConfig.from_dict(FPN.to_dict()) == FPN
+    assert DetectorConfig.from_dict(DetectorConfig().to_dict()) == DetectorConfig()
+
+
+def test_fpn_detector_detects_keeps_aspect_and_round_trips(tmp_path):
+    torch.manual_seed(0)
+    model = build_detector(["a", "b"], 2, FPN, backbone_weights=None).eval()
+    assert isinstance(model.backbone, FPNBackbone)
+    maps = model.backbone(torch.zeros(1, 3, 128, 160))
+    assert list(maps) == ["0", "1", "2", "pool"] and maps["0"].shape[-2:] == (16, 20)
+    img = _photo()
+    dets = detect(model, img, 0.0)
+    assert dets and all(0 <= d.box[0] < d.box[2] <= 160 and 0 <= d.box[1] < d.box[3] <= 120 for d in dets)
+    path = save_checkpoint(model, tmp_path / "fpn.pt")
+    assert not (tmp_path / "fpn.pt.partial").exists()
+    again = load_checkpoint(path, backbone_weights=None)
+    assert again.config == FPN and isinstance(again.backbone, FPNBackbone)
+    ident = model_id(again)
+    assert fold_batchnorm(again) > 0 and model_id(again) == ident  # the robot's folded copy keeps the id
+    assert last_layer(again).class_names == ["a", "b"]
+
+
+def test_the_eval_cache_gives_the_boxes_the_model_gives(tmp_path):
+    """Fine-tuning and evaluation read the frozen part once (the eval cache); with the aspect kept
+    the per-image input sizes must carry through to the same boxes as a full forward pass."""
+    import cv2
+
+    from shared.detection.data import LabelledImage, build_eval_cache, predict_from_cache
+
+    torch.manual_seed(1)
+    model = build_detector(["a"], 1, FPN, backbone_weights=None).eval()
+    paths = []
+    for i, (h, w) in enumerate(((120, 160), (160, 100))):
+        p = tmp_path / f"{i}.png"
+        cv2.imwrite(str(p), _photo(h, w, i))
+        paths.append(LabelledImage(p, w, h, np.zeros((0, 4), np.float32), []))
+    cache = build_eval_cache(model, paths, progress=False)
+    for im, det in zip(paths, predict_from_cache(model, cache)):
+        with torch.inference_mode():
+            full = model([torch.from_numpy(cv2.imread(str(im.path))[:, :, ::-1].copy()).permute(2, 0, 1).float() / 255])[0]
+        assert torch.allclose(det["boxes"], full["boxes"], atol=1e-3) and torch.allclose(det["scores"], full["scores"], atol=1e-4)
+
+
+def test_fpn_cached_features_feed_fine_tuning():
+    from shared.detection.fewshot import cache_image
+
+    model = build_detector(["a"], 1, FPN, backbone_weights=None).eval()
+    c = cache_image(model, _photo(), np.array([[40, 30, 110, 80]], np.float32), ["a"])
+    assert c.features.shape[1] == FPN.representation_size and c.n_gt == 1
+    assert c.gt_features("a").shape == (1, FPN.representation_size)
+
+
+def test_a_torn_or_foreign_checkpoint_is_refused_clearly(tmp_path):
+    model = build_detector(["a"], 1, FPN, backbone_weights=None)
+    good = save_checkpoint(model, tmp_path / "m.pt").read_bytes()
+    (tmp_path / "torn.pt").write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        load_checkpoint(tmp_path / "torn.pt", backbone_weights=None)
+    blob = torch.load(tmp_path / "m.pt", weights_only=True)
+    blob["config"]["fpn_channels"] = 64   # the weights of another architecture under this config
+    torch.save(blob, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="does not fit its own config"):
+        load_checkpoint(tmp_path / "other.pt", backbone_weights=None)
+    torch.save([1, 2], tmp_path / "list.pt")
+    with pytest.raises(ValueError, match="checkpoint format None"):
+        load_checkpoint(tmp_path / "list.pt", backbone_weights=None)
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(skip_block=14), "skip_block 0"),
+    (dict(backbone_stride=16), "backbone_stride 32"),
+    (dict(anchor_sizes=(16, 32, 64, 128, 256)), "one anchor size per level"),
+    (dict(max_size=100), "below input_size"),
+    (dict(neck="bifpn"), "neck must be"),
+])
+def test_bad_fpn_configs_are_refused(change, message):
+    import dataclasses
+
+    with pytest.raises(ValueError, match=message):
+        build_detector(["a"], 1, dataclasses.replace(FPN, **change), backbone_weights=None)
+
+
+# ---------------------------------------------------------------------------------------------
+# train-base --neck fpn on a few real photos
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture
+def real_data():
+    from shared.paths import aquarium_dir
+    from shared.vision.weights import weights_path
+
+    if not weights_path().exists() or not (aquarium_dir() / "train").is_dir():
+        pytest.skip("needs the ImageNet weights (make setup) and the aquarium data set")
+
+
+SMALL = ["train-base", "--neck", "fpn", "--max-images", "3", "--iters", "4", "--batch", "2", "--input-size", "128",
+         "--checkpoint-every", "1", "--eval-splits", "valid"]
+
+
+def _airint(argv):
+    from cli.main import main
+
+    return main([str(a) for a in argv])
+
+
+def test_train_base_fpn_writes_a_checkpoint_and_card(real_data, tmp_path):
+    out = tmp_path / "fpn.pt"
+    assert _airint([*SMALL, "--scales", "112", "128", "--out", out]) == 0
+    model = load_checkpoint(out)
+    assert model.config.neck == "fpn" and model.config.max_size == round(128 * 4 / 3)
+    assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
+    card = (tmp_path / "MODEL_CARD.md").read_text()
+    assert f"`{model_id(model)}`" in card and "feature pyramid" in card and "--neck fpn" in card
+    assert "12 training copies" in card  # 3 photos x 2 scales x (plain, mirrored)
+    assert not list(tmp_path.glob("*.resume")) and not list(tmp_path.glob("*.partial"))
+
+
+def test_an_interrupted_fpn_run_resumes_where_it_stopped(real_data, tmp_path, monkeypatch):
+    import training.fpn as fpn
+
+    out = tmp_path / "fpn.pt"
+    real = fpn.batch_maps
+    calls = []
+
+    def interrupt_third(entries):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(entries)
+
+    monkeypatch.setattr(fpn, "batch_maps", interrupt_third)
+    with pytest.raises(SystemExit, match="interrupted at iteration 2"):
+        _airint([*SMALL, "--no-eval", "--out", out])
+    resume = tmp_path / "fpn.pt.resume"
+    assert resume.exists() and not out.exists()
+    assert torch.load(resume, weights_only=False)["iteration"] == 2
+    monkeypatch.setattr(fpn, "batch_maps", real)
+    with pytest.raises(SystemExit, match="other settings .*lr"):
+        _airint([*SMALL, "--no-eval", "--lr", "0.002", "--resume", "--out", out])
+    assert _airint([*SMALL, "--no-eval", "--resume", "--out", out]) == 0
+    assert load_checkpoint(out).meta["resumed_at"] == 2 and not resume.exists()
+
+
+def test_resume_refuses_a_missing_or_torn_state(real_data, tmp_path):
+    out = tmp_path / "fpn.pt"
+    with pytest.raises(SystemExit, match="no interrupted run"):
+        _airint([*SMALL, "--no-eval", "--resume", "--out", out])
+    (tmp_path / "fpn.pt.resume").write_bytes(b"\x80\x02 torn")
+    with pytest.raises(SystemExit, match="not a resumable run"):
+        _airint([*SMALL, "--no-eval", "--resume", "--out", out])
+    with pytest.raises(SystemExit, match="one stage"):
+        _airint([*SMALL, "--no-eval", "--tune-from", "14", "--out", out])
