@@ -183,3 +183,55 @@ def test_resume_refuses_a_missing_or_torn_state(real_data, tmp_path):
         _airint([*SMALL, "--no-eval", "--resume", "--out", out])
     with pytest.raises(SystemExit, match="one stage"):
         _airint([*SMALL, "--no-eval", "--tune-from", "14", "--out", out])
+
+
+def test_committed_fpn_candidate_matches_its_model_card():
+    """models/base/aquarium-mnv2-fpn.pt (`make base-model-fpn`): loads on the CPU, is what its card says."""
+    import hashlib
+    import re
+
+    from shared.paths import REPO_ROOT
+    from shared.vision.weights import weights_path
+
+    ckpt = REPO_ROOT / "models" / "base" / "aquarium-mnv2-fpn.pt"
+    if not weights_path().exists():
+        pytest.skip("no ImageNet weights in the cache (make setup)")
+    assert ckpt.stat().st_size <= 30 * 1024 * 1024
+    card = ckpt.with_suffix(".md").read_text()
+    assert hashlib.sha256(ckpt.read_bytes()).hexdigest() in card
+    model = load_checkpoint(ckpt)
+    assert model.config.neck == "fpn" and f"`{model_id(model)}`" in card
+    assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
+    ap50 = float(re.search(r"mean \*\*\d+\.\d / (\d+\.\d)\*\*", card).group(1))
+    assert ap50 >= 45.0  # the frozen-backbone probe's 45.3, within its rounding
+
+
+def test_the_trainer_and_the_robot_share_an_fpn_model_through_the_head(tmp_path):
+    """The loop the product runs, on the multi-scale model: imprint + fine-tune at the base, the head
+    synced, applied by the robot's detector (BatchNorms folded) and used on a frame."""
+    import time
+
+    import cv2
+
+    from services.base.trainer import TrainerCore
+    from services.robot.detector import OnboardDetector
+    from shared.wire.protocol import Annotation, Frame
+
+    def tiny():
+        torch.manual_seed(0)
+        return build_detector(["a"], 1, FPN, backbone_weights=None).eval()
+
+    (tmp_path / "images").mkdir()
+    img = _photo()
+    cv2.imwrite(str(tmp_path / "images" / "s1.jpg"), img)
+    core = TrainerCore(tiny(), tmp_path / "state", tmp_path, idle_after_iters=3)
+    ann = Annotation("a1", "r1", 1, "images/s1.jpg", 160, 120,
+                     [{"box": [40.0, 30.0, 110.0, 80.0], "label": "ray", "score": 1.0}], time.time())
+    assert core.on_annotation("k", ann.encode()) == ["ray"]
+    assert core.train(5.0) == 3
+    robot = OnboardDetector(tiny(), "r1", score_thresh=0.0)
+    assert robot.on_head("head", core.next_head())
+    assert "ray" in robot.informed
+    ok, jpeg = cv2.imencode(".jpg", img)
+    dets = robot.on_frame("frame", Frame("r1", 7, time.time(), jpeg.tobytes(), 160, 120).encode())
+    assert dets is not None and dets.seq == 7 and dets.model_id == model_id(tiny()) and dets.boxes
