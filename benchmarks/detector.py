@@ -35,12 +35,17 @@ def _images(novel: str = "stingray"):
     return [im for im in train if novel in im.labels][:3], [im for im in valid if novel in im.labels][:6]
 
 
-def bench_fps(models, images, n: int = 30) -> list[float]:
+def bench_fps(models, images, n: int = 30, size: tuple[int, int] | None = None) -> list[float]:
     """Frames/s of each model (median frame time), the models taking turns frame by frame so
-    that a machine slowing down meanwhile slows them alike."""
+    that a machine slowing down meanwhile slows them alike. ``size``: the photos resized to
+    (width, height) first, as the camera sends them (default: as they are)."""
+    import cv2
+
     from shared.detection.model import detect, read_bgr
 
     frames = [read_bgr(im.path) for im in images]
+    if size:
+        frames = [cv2.resize(f, size) for f in frames]
     for m in models:
         detect(m, frames[0])
     times: list[list[float]] = [[] for _ in models]

@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import math
 import os
 import random
 import time
@@ -32,6 +31,7 @@ from shared.detection.data import (ProgressBar, build_eval_cache, coco_ap, dummy
 from shared.detection.model import (DetectorConfig, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
                              run_blocks, save_checkpoint, set_pca_reduction, stored_key)
 from shared.paths import aquarium_dir
+from training.loop import lr_schedule, take_step
 
 log = logging.getLogger("airint.train_base")
 
@@ -96,24 +96,6 @@ def round_to_stored_precision(model, dtype=torch.float16) -> None:
                 v.copy_(v.to(dtype).to(v.dtype))
 
 
-def lr_schedule(args):
-    """``lr_at(iteration)``: a linear warm-up then x0.1 at 70 % and 90 % (step), or a short warm-up
-    and a cosine decay (cosine)."""
-    warm = min(200, args.iters // 10)
-    steps = (int(args.iters * 0.7), int(args.iters * 0.9))
-
-    def lr_at(it):
-        if args.schedule == "cosine":
-            w = min(50, max(1, args.iters // 10))
-            return args.lr * ((it + 1) / w if it < w else 0.5 * (1 + math.cos(math.pi * it / args.iters)))
-        f = 0.1 ** sum(it >= s for s in steps)
-        if it < warm:
-            f *= 0.001 + (1 - 0.001) * it / warm
-        return args.lr * f
-
-    return lr_at
-
-
 def train(args) -> dict:
     torch.set_num_threads(max(1, args.threads))
     torch.manual_seed(args.seed)
@@ -133,7 +115,7 @@ def train(args) -> dict:
                              "--reduce or --joint")
         from training.fpn import train_fpn
 
-        model, result = train_fpn(args, base, dataset, train_imgs, lr_schedule(args), log_file)
+        model, result = train_fpn(args, base, dataset, train_imgs, log_file)
         round_to_stored_precision(model)
         result.update(_run_facts(args, base, dataset, train_imgs, all_names))
         return finish(model, result, args, dataset, base, log_file)
@@ -216,13 +198,7 @@ def train(args) -> dict:
         box_fm = fm if args.joint or args.tune_from else {"0": fm["0"].detach()}
         _, det_losses = model.roi_heads(box_fm, proposals, il.image_sizes, targets)
         losses = {**rpn_losses, **det_losses}
-        loss = sum(losses.values())
-        if not math.isfinite(loss.item()):
-            raise RuntimeError(f"loss is {float(loss)} at iteration {it}: lower --lr")
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        ema = take_step(opt, losses, it, ema)
         bar.update(postfix=f"loss {ema:.3f} lr {lr_at(it):.4f}")
     bar.close()
     t_train = time.monotonic() - t1

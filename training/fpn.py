@@ -16,7 +16,6 @@ the same copies).
 """
 from __future__ import annotations
 
-import math
 import random
 import time
 from pathlib import Path
@@ -28,6 +27,7 @@ from torchvision.models.detection.image_list import ImageList
 
 from shared.detection.data import ProgressBar, transformed_sample
 from shared.detection.model import FPN_TAPS, DetectorConfig, build_detector, last_layer, read_bgr
+from training.loop import lr_schedule, take_step
 
 #: Stride of each tapped level (FPN_TAPS' names): what a padded batch's input size follows from.
 STRIDES = {"0": 8, "1": 16, "2": 32}
@@ -103,9 +103,10 @@ def _save_resume(path: Path, state: dict) -> None:
     tmp.replace(path)
 
 
-def train_fpn(args, base: list[str], dataset: str, train_imgs, lr_at, log_file=None):
+def train_fpn(args, base: list[str], dataset: str, train_imgs, log_file=None):
     """Train the FPN detector; returns ``(model in eval mode, the run's record)``."""
     scales = sorted(set(args.scales or [args.input_size]))
+    lr_at = lr_schedule(args)
     model = build_detector(base, args.novel_capacity, fpn_config(args), "local")
     features = model.backbone.features
     trains = [model.backbone.fpn, model.rpn, model.roi_heads]
@@ -171,13 +172,7 @@ def train_fpn(args, base: list[str], dataset: str, train_imgs, lr_at, log_file=N
             fm = model.backbone.fpn(maps)
             proposals, rpn_losses = model.rpn(il, fm, targets)
             _, det_losses = model.roi_heads(fm, proposals, il.image_sizes, targets)
-            loss = sum({**rpn_losses, **det_losses}.values())
-            if not math.isfinite(loss.item()):
-                raise RuntimeError(f"loss is {float(loss)} at iteration {it}: lower --lr")
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+            ema = take_step(opt, {**rpn_losses, **det_losses}, it, ema)
             order = order[args.batch:]
             bar.update(postfix=f"loss {ema:.3f} lr {lr_at(it):.5f}")
             if args.checkpoint_every and (it + 1) % args.checkpoint_every == 0 and it + 1 < args.iters:
