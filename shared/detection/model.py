@@ -53,6 +53,7 @@ from shared.vision.weights import load_imagenet_features
 CHECKPOINT_FORMAT = 1
 BACKGROUND = "__background__"
 UNUSED_LOGIT = -1e4  # unused slots: softmax gives exactly 0, they never win
+IMAGENET_MEAN, IMAGENET_STD = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]  # the model's transform normalises
 
 
 @dataclass
@@ -379,17 +380,19 @@ def build_detector(class_names: Sequence[str], novel_capacity: int = 10, config:
     roi_pool = MultiScaleRoIAlign(featmap_names=["0"], output_size=cfg.roi_output_size, sampling_ratio=2)
     box_head = TwoMLPHead(cfg.reduced_channels * cfg.roi_output_size ** 2, cfg.representation_size)
     predictor = CosineBoxPredictor(cfg.representation_size, class_names, novel_capacity, cfg.cosine_scale)
+    return _assemble(backbone, anchors, roi_pool, box_head, predictor, cfg)
+
+
+def _assemble(backbone: nn.Module, anchors: AnchorGenerator, roi_pool: MultiScaleRoIAlign, box_head: nn.Module,
+              predictor: CosineBoxPredictor, cfg: DetectorConfig) -> FasterRCNN:
+    """torchvision's FasterRCNN from our parts, with the config's proposal counts and input transform."""
     model = FasterRCNN(
         backbone, num_classes=None, rpn_anchor_generator=anchors, box_roi_pool=roi_pool, box_head=box_head,
-        box_predictor=predictor, min_size=cfg.input_size, max_size=cfg.input_size,
+        box_predictor=predictor, min_size=cfg.input_size, max_size=cfg.max_size or cfg.input_size,
         rpn_pre_nms_top_n_train=cfg.rpn_pre_nms_train, rpn_post_nms_top_n_train=cfg.rpn_post_nms_train,
         rpn_pre_nms_top_n_test=cfg.rpn_pre_nms_test, rpn_post_nms_top_n_test=cfg.rpn_post_nms_test,
         box_score_thresh=cfg.box_score_thresh, box_detections_per_img=cfg.box_detections_per_img,
         box_batch_size_per_image=cfg.box_batch_size_per_image)
-    return _finish_detector(model, cfg)
-
-
-def _finish_detector(model: FasterRCNN, cfg: DetectorConfig) -> FasterRCNN:
     if cfg.max_size:  # short side input_size, long side at most max_size, padded to a multiple of 32
         if cfg.max_size < cfg.input_size:
             raise ValueError(f"max_size {cfg.max_size} is below input_size {cfg.input_size}")
@@ -399,9 +402,6 @@ def _finish_detector(model: FasterRCNN, cfg: DetectorConfig) -> FasterRCNN:
                                                    fixed_size=(cfg.input_size, cfg.input_size))
     model.config = cfg
     return model
-
-
-IMAGENET_MEAN, IMAGENET_STD = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]
 
 
 def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: DetectorConfig,
@@ -421,14 +421,7 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
                                   sampling_ratio=2)
     box_head = TwoMLPHead(cfg.fpn_channels * cfg.roi_output_size ** 2, cfg.representation_size)
     predictor = CosineBoxPredictor(cfg.representation_size, class_names, novel_capacity, cfg.cosine_scale)
-    model = FasterRCNN(
-        backbone, num_classes=None, rpn_anchor_generator=anchors, box_roi_pool=roi_pool, box_head=box_head,
-        box_predictor=predictor, min_size=cfg.input_size, max_size=cfg.max_size or cfg.input_size,
-        rpn_pre_nms_top_n_train=cfg.rpn_pre_nms_train, rpn_post_nms_top_n_train=cfg.rpn_post_nms_train,
-        rpn_pre_nms_top_n_test=cfg.rpn_pre_nms_test, rpn_post_nms_top_n_test=cfg.rpn_post_nms_test,
-        box_score_thresh=cfg.box_score_thresh, box_detections_per_img=cfg.box_detections_per_img,
-        box_batch_size_per_image=cfg.box_batch_size_per_image)
-    return _finish_detector(model, cfg)
+    return _assemble(backbone, anchors, roi_pool, box_head, predictor, cfg)
 
 
 def last_layer(model: FasterRCNN) -> CosineBoxPredictor:
