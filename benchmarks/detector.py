@@ -183,7 +183,7 @@ def _delays(latency: float, any_box: float, t_head: float) -> dict:
 
 def bench_detector(quick: bool = False) -> dict:
     """All detector figures (1 torch thread). Missing checkpoint or data set: ``{"skipped": why}``."""
-    from shared.detection.model import CosineBoxPredictor, fold_batchnorm, load_checkpoint
+    from shared.detection.model import CosineBoxPredictor, fold_batchnorm, last_layer, load_checkpoint
     from shared.detection.headsync import head_message
 
     if not CHECKPOINT.exists() or not aquarium_dir().exists():
@@ -210,7 +210,8 @@ def bench_detector(quick: bool = False) -> dict:
         # behaviour before 2026-12-16): faster boxes, and boxes on half the frames without the class
         latency, any_box, _, t_head = bench_annotation_to_detection(first_head_iters=0)
         out["bare_imprint"] = _delays(latency, any_box, t_head)
-        p20 = CosineBoxPredictor(model.config.representation_size, [f"c{i}" for i in range(20)], novel_capacity=0)
+        own = last_layer(model)  # the model's own widths (a semantic model's last layer is wider)
+        p20 = CosineBoxPredictor(own.in_features, [f"c{i}" for i in range(20)], novel_capacity=0, split=own.split)
         out["head_payload_bytes_20_classes"] = len(head_message(p20, 1, "0123456789abcdef").encode())
         return out
     finally:

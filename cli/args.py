@@ -49,6 +49,11 @@ def train_base(p: argparse.ArgumentParser) -> None:
                    help="--neck fpn: short sides the training copies are cached at (scale jitter; default --input-size)")
     p.add_argument("--color-jitter", type=float, default=0.2,
                    help="--neck fpn: brightness/contrast/saturation jitter of every cached copy but the first (0 = off)")
+    p.add_argument("--semantic", type=int, default=None, metavar="SIZE",
+                   help="--neck fpn: the last layer also sees each RoI's ImageNet 1280-d feature (RoIAlign SIZE x SIZE "
+                        "of the frozen stride-32 map, averaged), added after training with zero weights for the "
+                        "base classes; what new classes are learnt from (docs/detector.md). Default 3 with --neck fpn; "
+                        "0 = off")
     p.add_argument("--checkpoint-every", type=int, default=100,
                    help="--neck fpn: save the run's state every this many iterations (OUT.resume)")
     p.add_argument("--resume", action="store_true",
@@ -57,8 +62,9 @@ def train_base(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-images", type=int, default=0, help="0 = all (smoke runs: a few)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--out", default=str(base_checkpoint()), help="checkpoint to write")
-    p.add_argument("--card", default=None, help="model card path (default: MODEL_CARD.md beside --out)")
+    p.add_argument("--out", default="var/base-model.pt",
+                   help="checkpoint to write (the committed default model is rebuilt by make base-model)")
+    p.add_argument("--card", default=None, help="model card path (default: --out with the suffix .md)")
     p.add_argument("--log-file", default=None, help="also write progress lines here")
     p.add_argument("--no-eval", action="store_true", help="skip the base AP evaluation")
 

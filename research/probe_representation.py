@@ -37,7 +37,10 @@ from shared.detection.boxes import ON_INSTANCE_IOU
 from shared.detection.data import coco_ap, load_split, read_bgr, transformed_input
 from shared.detection.fewshot import k_shot_images
 from shared.detection.model import build_detector, load_checkpoint
-from shared.paths import aquarium_dir, base_checkpoint
+from shared.paths import REPO_ROOT, aquarium_dir
+
+#: The model this probe measured (docs/detector.md, "Where a new class is lost"): the single-map one.
+SINGLE_MAP = REPO_ROOT / "models" / "base" / "aquarium-mnv2-single.pt"
 
 KINDS = ("box_head", "pca", "tuned", "imagenet", "box_head+tuned")
 SCALE = 20.0       # the detector's cosine scale
@@ -108,7 +111,8 @@ def score(ev_reps, kind, W, novel, eval_imgs, size):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m research.probe_representation", description=__doc__.split("\n")[0])
-    ap.add_argument("--checkpoint", default=str(base_checkpoint()))
+    ap.add_argument("--checkpoint", default=str(SINGLE_MAP),
+                    help="a single-map model (the representations are that model's parts; default: the one measured)")
     ap.add_argument("--dataset", default="", help="YOLO data set (default ../shared/data/aquarium)")
     ap.add_argument("--novel", default="puffin,starfish,stingray")
     ap.add_argument("--shots", type=int, nargs="+", default=[1, 3])
@@ -122,6 +126,9 @@ def main(argv=None) -> int:
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
     dataset = args.dataset or str(aquarium_dir())
     model = load_checkpoint(args.checkpoint).eval()
+    if model.config.neck != "single":
+        ap.error(f"{args.checkpoint}: a {model.config.neck!r} model; this probe reads a single-map model's parts "
+                 f"(its PCA reduction and tuned blocks)")
     imagenet = build_detector(["x"], config=model.config).backbone.features.eval()
     train, _ = load_split(dataset, ["train"])
     eval_imgs, _ = load_split(dataset, ["valid", "test"], keep=novel)
@@ -147,7 +154,7 @@ def main(argv=None) -> int:
                 runs.append({"seed": seed, "shots": k, "kind": kd, "AP50": ap50["AP50"],
                              "per_class_AP50": {c: ap50["per_class"][c]["AP50"] for c in novel}, "images": hits})
                 print(f"probe: seed {seed} {k}-shot {kd}: AP50 {ap50['AP50']:.2f}", file=sys.stderr)
-    print(f"| shots | representation | novel AP50 (proposal boxes) | "
+    print("| shots | representation | novel AP50 (proposal boxes) | "
           + " | ".join(f"{c}: photos hit at {FALSE_ALARMS:.0%} false alarms (ceiling)" for c in novel) + " |")
     print("|---|---|---|" + "---|" * len(novel))
     for k in args.shots:

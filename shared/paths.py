@@ -34,4 +34,4 @@ def subt_dir() -> Path:
 def base_checkpoint(configured: str | os.PathLike = "") -> Path:
     """The base detector: ``configured`` (config ``detector.checkpoint`` / ``trainer.checkpoint``, a flag)
     or, when that is empty, the one committed in ``models/base/``. The one place that default lives."""
-    return Path(configured) if str(configured) else REPO_ROOT / "models" / "base" / "aquarium-mnv2.pt"
+    return Path(configured) if str(configured) else REPO_ROOT / "models" / "base" / "aquarium-mnv2-fpn.pt"

@@ -121,7 +121,7 @@ def test_committed_checkpoint_matches_its_model_card():
     from shared.vision.weights import weights_path
 
     ckpt = base_checkpoint()
-    card = ckpt.parent / "MODEL_CARD.md"
+    card = ckpt.with_suffix(".md")
     if not ckpt.exists() or not weights_path().exists():
         pytest.skip("no committed checkpoint or no ImageNet weights in the cache")
     assert ckpt.stat().st_size <= 30 * 1024 * 1024
@@ -151,7 +151,7 @@ def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
                        "--out", str(out)]) == 0
     model = load_checkpoint(out)
     assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
-    card = (tmp_path / "MODEL_CARD.md").read_text()
+    card = (tmp_path / "m.md").read_text()
     assert hashlib.sha256(out.read_bytes()).hexdigest() in card and f"`{model_id(model)}`" in card
     assert "adamw" in card
     # the second stage: the last MobileNetV2 stage trains too, starting from the first stage's model
@@ -169,7 +169,7 @@ def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
     assert "two stages" in card2 and hashlib.sha256(out.read_bytes()).hexdigest()[:16] in card2
     with pytest.raises(SystemExit, match="--init"):
         train_base(["--max-images", "4", "--iters", "2", "--tune-from", "14", "--out", str(tmp_path / "x.pt")])
-    assert "their images stay as background" in card and "`make base-model`" in card2
+    assert "their images stay as background" in card and "`make base-model-single`" in card2
     # --other-images drop: the card says so and gives the commands, not the Makefile's recipe
     assert train_base(["--max-images", "4", "--iters", "2", "--batch", "2", "--input-size", "128", "--no-eval",
                        "--other-images", "drop", "--out", str(tmp_path / "d.pt"), "--card", str(tmp_path / "D.md")]) == 0

@@ -28,7 +28,8 @@ def run(*argv):
     return eval_fsod.run(p.parse_args([str(a) for a in argv]))
 
 
-SMALL = ("--shots", 1, "--ratio", 3, "--methods", "air,imprint", "--budget", 8, "--checkpoints", 4, 8,
+# the budget covers caching the shot photos (the default model reads them at 448 px) and some steps
+SMALL = ("--shots", 1, "--ratio", 3, "--methods", "air,imprint", "--budget", 20, "--checkpoints", 10, 20,
          "--arrival", 0.1, "--max-eval-images", 4)
 
 
@@ -37,7 +38,7 @@ def test_runs_resume_and_merge(tmp_path, capsys):
     first = run(*SMALL, "--seeds", 1, "--json", a, "--plot", tmp_path / "a.png")
     assert [(r["seed"], r["shots"], r["method"]) for r in first["runs"]] == [(0, 1, "air-r3"), (0, 1, "imprint")]
     air = first["summary"]["1shot/air-r3"]
-    assert air["curve_t"] == [4.0, 8.0] and air["iterations"] > 0 and air["seeds"] == 1
+    assert air["curve_t"] == [10.0, 20.0] and air["iterations"] > 0 and air["seeds"] == 1
     assert first["clock"] == "cpu" and first["fixed"] == "base" and first["imprint"] == "centred"
     assert "| 1 | air-r3 | 1 |" in first["table"] and "base AP before fine-tuning" in first["table"]
     op = first["runs"][0]["final"]["operating"]

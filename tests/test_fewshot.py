@@ -161,12 +161,12 @@ def test_head_round_trip_and_size(tiny):
     payload = msg.encode()
     assert len(payload) <= 1_000_000
     back = decode(HeadUpdate, payload)
-    p2 = predictor_from_head(back, 512)
+    p2 = predictor_from_head(back, pred)
     assert p2.slot_names == pred.slot_names
     assert torch.allclose(p2.cls_weight, pred.cls_weight.half().float())
     assert torch.equal(p2.active, pred.active)
     m32 = head_message(pred, version=4, model_id="abc123", dtype="float32")
-    assert torch.equal(predictor_from_head(decode(HeadUpdate, m32.encode()), 512).cls_weight, pred.cls_weight)
+    assert torch.equal(predictor_from_head(decode(HeadUpdate, m32.encode()), pred).cls_weight, pred.cls_weight)
 
 
 def test_head_of_another_model_or_older_version_is_refused(tiny):
@@ -191,7 +191,7 @@ def test_tampered_or_malformed_head_is_refused():
     data[0] ^= 0xFF
     bad["cls_weight"] = dict(bad["cls_weight"], data=bytes(data))
     with pytest.raises(HeadRejected, match="checksum"):
-        predictor_from_head(HeadUpdate(**{**msg.__dict__, "tensors": bad}), 8)
+        predictor_from_head(HeadUpdate(**{**msg.__dict__, "tensors": bad}), pred)
     wire = msg.to_wire()
     wire["tensors"]["cls_weight"]["shape"] = [99, 8]
     import msgpack

@@ -138,12 +138,14 @@ def _airint(argv):
 
 def test_train_base_fpn_writes_a_checkpoint_and_card(real_data, tmp_path):
     out = tmp_path / "fpn.pt"
-    assert _airint([*SMALL, "--scales", "112", "128", "--out", out]) == 0
+    assert _airint([*SMALL, "--scales", "112", "128", "--semantic", "2", "--out", out]) == 0
     model = load_checkpoint(out)
-    assert model.config.neck == "fpn" and model.config.max_size == round(128 * 4 / 3)
+    assert model.config.neck == "fpn" and model.config.max_size == round(128 * 4 / 3) and model.config.semantic == 2
     assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
-    card = (tmp_path / "MODEL_CARD.md").read_text()
+    assert not last_layer(model).cls_weight[:, last_layer(model).split:].any()  # nothing trained reads it
+    card = (tmp_path / "fpn.md").read_text()
     assert f"`{model_id(model)}`" in card and "feature pyramid" in card and "--neck fpn" in card
+    assert "--semantic 2" in card and "ImageNet feature" in card
     assert "12 training copies" in card  # 3 photos x 2 scales x (plain, mirrored)
     assert not list(tmp_path.glob("*.resume")) and not list(tmp_path.glob("*.partial"))
 
@@ -185,8 +187,8 @@ def test_resume_refuses_a_missing_or_torn_state(real_data, tmp_path):
         _airint([*SMALL, "--no-eval", "--tune-from", "14", "--out", out])
 
 
-def test_committed_fpn_candidate_matches_its_model_card():
-    """models/base/aquarium-mnv2-fpn.pt (`make base-model-fpn`): loads on the CPU, is what its card says."""
+def test_committed_default_model_is_the_semantic_pyramid_its_card_describes():
+    """models/base/aquarium-mnv2-fpn.pt (`make base-model`), the default: loads on the CPU, is what its card says."""
     import hashlib
     import re
 
@@ -199,8 +201,11 @@ def test_committed_fpn_candidate_matches_its_model_card():
     assert ckpt.stat().st_size <= 30 * 1024 * 1024
     card = ckpt.with_suffix(".md").read_text()
     assert hashlib.sha256(ckpt.read_bytes()).hexdigest() in card
+    from shared.paths import base_checkpoint
+
+    assert base_checkpoint() == ckpt
     model = load_checkpoint(ckpt)
-    assert model.config.neck == "fpn" and f"`{model_id(model)}`" in card
+    assert model.config.neck == "fpn" and model.config.semantic == 3 and f"`{model_id(model)}`" in card
     assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
     ap50 = float(re.search(r"mean \*\*\d+\.\d / (\d+\.\d)\*\*", card).group(1))
     assert ap50 >= 45.0  # the frozen-backbone probe's 45.3, within its rounding
@@ -235,3 +240,66 @@ def test_the_trainer_and_the_robot_share_an_fpn_model_through_the_head(tmp_path)
     ok, jpeg = cv2.imencode(".jpg", img)
     dets = robot.on_frame("frame", Frame("r1", 7, time.time(), jpeg.tobytes(), 160, 120).encode())
     assert dets is not None and dets.seq == 7 and dets.model_id == model_id(tiny()) and dets.boxes
+
+
+# ---------------------------------------------------------------------------------------------
+# Semantic models: the last layer also sees each RoI's ImageNet feature (DetectorConfig.semantic)
+# ---------------------------------------------------------------------------------------------
+def test_add_semantic_keeps_the_base_detections_and_gets_its_own_id(tmp_path):
+    from shared.detection.model import SemanticRoIPool, add_semantic
+
+    torch.manual_seed(3)
+    model = build_detector(["a", "b"], 2, FPN, backbone_weights=None).eval()
+    sem = add_semantic(model, 2)
+    assert sem.config.semantic == 2 and isinstance(sem.roi_heads.box_roi_pool, SemanticRoIPool)
+    pred = last_layer(sem)
+    assert pred.in_features == FPN.representation_size + 1280 and pred.reg_features == FPN.representation_size
+    img = _photo()
+    before, after = detect(model, img, 0.0), detect(sem, img, 0.0)
+    assert before and len(before) == len(after)
+    for x, y in zip(before, after):  # zero weights on the new part: the same boxes, labels and scores
+        assert x.label == y.label and abs(x.score - y.score) < 1e-5 and np.allclose(x.box, y.box, atol=1e-3)
+    assert model_id(sem) != model_id(model)
+    again = load_checkpoint(save_checkpoint(sem, tmp_path / "sem.pt"), backbone_weights=None)
+    assert again.config == sem.config and last_layer(again).split == FPN.representation_size
+    ident = model_id(again)  # (random features here: the id is not the saved model's)
+    assert fold_batchnorm(again) > 0 and model_id(again) == ident
+    with pytest.raises(ValueError, match="already has semantic"):
+        add_semantic(sem, 2)
+
+
+def test_semantic_features_reach_the_cache_the_imprint_and_the_robot(tmp_path):
+    """The fine-tuning cache carries both parts; the imprint weighs them alike however large the box
+    head's outputs are; a head of the semantic model applies to the robot's semantic model only."""
+    from shared.detection.fewshot import cache_image, imprint
+    from shared.detection.headsync import HeadRejected, apply_head, head_message
+    from shared.detection.model import add_semantic
+
+    torch.manual_seed(4)
+    plain = build_detector(["a"], 1, FPN, backbone_weights=None).eval()
+    sem = add_semantic(plain, 2)
+    c = cache_image(sem, _photo(), np.array([[40, 30, 110, 80]], np.float32), ["a"])
+    rep = FPN.representation_size
+    assert c.features.shape[1] == rep + 1280
+    pred = last_layer(sem)
+    feats = torch.cat([1000 * torch.rand(3, rep), torch.rand(3, 1280)], 1)
+    slot = imprint(pred, "ray", feats, torch.cat([1000 * torch.rand(9, rep), torch.rand(9, 1280)], 1))
+    w = pred.cls_weight[slot].detach()
+    assert w[rep:].norm() > 0.2 * w[:rep].norm()  # the ImageNet part is not swamped by the box head's scale
+    ident = model_id(sem)
+    applied = apply_head(sem, head_message(pred, 2, ident), ident, current_version=1)
+    assert applied.split == rep and "ray" in applied.class_names
+    with pytest.raises(HeadRejected, match="do not fit"):
+        apply_head(plain, head_message(pred, 2, model_id(plain)), model_id(plain), current_version=1)
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(semantic=15), "semantic must be"),
+    (dict(neck="single", backbone_stride=16, skip_block=14, anchor_sizes=(16, 32, 64, 128, 256), max_size=0),
+     "semantic features need neck 'fpn'"),
+])
+def test_bad_semantic_configs_are_refused(change, message):
+    import dataclasses
+
+    with pytest.raises(ValueError, match=message):
+        build_detector(["a"], 1, dataclasses.replace(FPN, **{"semantic": 2, **change}), backbone_weights=None)

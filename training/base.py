@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import random
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ import torch
 
 from shared.detection.data import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
                             predict_from_cache, transformed_input)
-from shared.detection.model import (DetectorConfig, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
+from shared.detection.model import (DetectorConfig, add_semantic, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
                              run_blocks, save_checkpoint, set_pca_reduction, stored_key)
 from shared.paths import aquarium_dir
 from training.loop import lr_schedule, take_step
@@ -109,6 +108,8 @@ def train(args) -> dict:
         train_imgs = train_imgs[: args.max_images]
     if not train_imgs:
         raise SystemExit(f"no training photos in {dataset} ({args.train_splits}) with --other-images {args.other_images}")
+    if args.semantic is None:  # on by default where it can be: the pyramid route
+        args.semantic = 3 if args.neck == "fpn" else 0
     if args.neck == "fpn":
         if args.init or args.tune_from or args.reduce != "pca" or args.joint:
             raise SystemExit("--neck fpn trains in one stage on the frozen ImageNet maps: no --init, --tune-from, "
@@ -117,10 +118,13 @@ def train(args) -> dict:
 
         model, result = train_fpn(args, base, dataset, train_imgs, log_file)
         round_to_stored_precision(model)
+        if args.semantic:  # nothing trained reads it: added after training (its base rows are zero)
+            model = add_semantic(model, args.semantic)
+            result["semantic"] = args.semantic
         result.update(_run_facts(args, base, dataset, train_imgs, all_names))
         return finish(model, result, args, dataset, base, log_file)
-    if args.resume or args.scales:
-        raise SystemExit("--resume and --scales are for --neck fpn")
+    if args.resume or args.scales or args.semantic:
+        raise SystemExit("--resume, --scales and --semantic are for --neck fpn")
     if args.tune_from and not args.init:
         raise SystemExit("--tune-from is a second stage: give the first stage's checkpoint with --init")
     if args.init:
@@ -245,7 +249,7 @@ def finish(model, result: dict, args, dataset, base, log_file) -> dict:
     out = save_checkpoint(model, args.out, meta=result)
     result["sha256"] = hashlib.sha256(out.read_bytes()).hexdigest()
     result["bytes"] = out.stat().st_size
-    card = Path(args.card) if args.card else out.parent / "MODEL_CARD.md"
+    card = Path(args.card) if args.card else out.with_suffix(".md")
     write_model_card(card, out, result, args)
     if log_file:
         print(json.dumps(result), file=log_file, flush=True)
@@ -258,7 +262,8 @@ def stage_command(r: dict) -> str:
         return (f"airint train-base --neck fpn --input-size {r['input_size']} --max-size {r['max_size']} "
                 f"--fpn-channels {r['fpn_channels']} --scales {' '.join(map(str, r['scales']))} "
                 f"--color-jitter {r['color_jitter']} --iters {r['iters']} --batch {r['batch']} "
-                f"--optimizer {r['optimizer']} --lr {r['lr']} --schedule {r['schedule']}{drop} --threads {r['threads']}")
+                f"--optimizer {r['optimizer']} --lr {r['lr']} --schedule {r['schedule']}{drop}"
+                f"{' --semantic %d' % r['semantic'] if r.get('semantic') else ''} --threads {r['threads']}")
     if r.get("tune_from"):
         return (f"airint train-base --init STAGE1.pt --tune-from {r['tune_from']} --schedule {r['schedule']} "
                 f"--iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']}{drop} "
@@ -282,6 +287,15 @@ def frozen_stage_text(r: dict) -> str:
             f"  Seed {r['seed']}.")
 
 
+def semantic_text(r: dict) -> str:
+    if not r.get("semantic"):
+        return ""
+    return (f"\nThe last layer also reads each RoI's ImageNet feature (`--semantic {r['semantic']}`: MobileNetV2's own\n"
+            f"1280-channel last layer on the stride-32 map, RoIAligned {r['semantic']}x{r['semantic']} and averaged; "
+            f"each part L2-normalised\non its own). Nothing was trained on it: the background and base rows are zero "
+            f"there, so they score\nas the pyramid model alone; the classes learnt later use it.")
+
+
 def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
     ap = r.get("base_ap", {})
     s1 = r.get("stage1")
@@ -298,7 +312,7 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
             f"The tuned blocks are in\n     this file ({'fp16'}); the earlier ones are the ImageNet weights.")
         reproduce = (f"`{stage_command(s1)} --out STAGE1.pt`, then\n`{stage_command(r)}`")
         if r.get("other_images", "background") == "background":  # the Makefile's recipe
-            reproduce = f"`make base-model` (= {reproduce})"
+            reproduce = f"`make base-model-single` (= {reproduce})"
         frozen_text = (f"(blocks 0-{r['tune_from'] - 1} frozen, not in this file: fetched at setup by `make setup`; "
                        f"blocks {r['tune_from']}-18 tuned)")
     elif r.get("neck") == "fpn":
@@ -329,7 +343,7 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
 ({r['fpn_channels']} channels, plus a max-pooled level), an RPN with one anchor size a level (16, 32, 64, 128) x ratios
 {list(DetectorConfig().aspect_ratios)}, RoIs pooled from the level their size fits, a two-layer box head (512-d) and
 TFA's cosine last layer (scale 20) with slots for background, the base classes and {args.novel_capacity} novel slots.
-Input: short side {r['input_size']} px, long side at most {r['max_size']} (aspect kept)."""
+Input: short side {r['input_size']} px, long side at most {r['max_size']} (aspect kept).{semantic_text(r)}"""
     else:
         arch = f"""Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
 {frozen_text}{skip_text}, a 1x1 conv to 256, an RPN

@@ -392,7 +392,7 @@ class HeadEvaluator:
             pred, version = last_layer(self.model), 0
         else:
             msg = decode(HeadUpdate, head_payload)
-            pred, version = predictor_from_head(msg, last_layer(self.model).in_features), msg.version
+            pred, version = predictor_from_head(msg, last_layer(self.model)), msg.version
         res = coco_ap(self.images, predict_from_cache(self.model, self.cache, pred), pred.slot_names, classes)
         return {"version": version, **res}
 

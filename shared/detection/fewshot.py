@@ -193,26 +193,30 @@ class WeightedMixtureSampler:
 # ---------------------------------------------------------------------------------------------
 # Imprinting
 # ---------------------------------------------------------------------------------------------
-def imprint_weight(features: torch.Tensor, background: torch.Tensor | None = None) -> torch.Tensor:
+def imprint_weight(features: torch.Tensor, background: torch.Tensor | None = None, normalized=None) -> torch.Tensor:
     """Qi et al.'s weight imprinting: the normalised mean of the L2-normalised box features.
 
     ``background`` (box-head features of background RoIs, e.g. the shot image's other proposals):
     their normalised mean is subtracted first ("centred" imprinting). Box-head features come out of
     a ReLU, so every RoI has a large cosine with a plain imprinted weight and the new class fires on
     everything; the difference points from "any RoI" to "this object" (docs/detector.md).
+
+    ``normalized``: how the last layer normalises a feature (:meth:`CosineBoxPredictor.normalized`;
+    a semantic model normalises its two parts apart); default: the whole vector.
     """
     if features.numel() == 0:
         raise ValueError("imprinting needs at least one box")
-    w = F.normalize(features.float(), dim=1).mean(0)
+    norm = normalized or (lambda x: F.normalize(x.float(), dim=1))
+    w = norm(features.float()).mean(0)
     if background is not None and len(background):
-        w = w - F.normalize(background.float(), dim=1).mean(0)
+        w = w - norm(background.float()).mean(0)
     return F.normalize(w, dim=0)
 
 
 def imprint(predictor: CosineBoxPredictor, name: str, features: torch.Tensor,
             background: torch.Tensor | None = None) -> int:
     """Add (or re-imprint) class ``name`` from its boxes' features; grow if needed; return its slot."""
-    w = imprint_weight(features, background)
+    w = imprint_weight(features, background, predictor.normalized)
     slot = predictor.slot_of(name)
     if slot is None:
         return predictor.add_class(name, w)

@@ -57,20 +57,21 @@ def _unpack(t: dict) -> torch.Tensor:
     return torch.from_numpy(arr.copy()).to(torch.bool if t["dtype"] == "bool" else torch.float32)
 
 
-def predictor_from_head(msg: HeadUpdate, in_features: int) -> CosineBoxPredictor:
-    """A new fp32 predictor holding the head (checksum and shapes checked)."""
+def predictor_from_head(msg: HeadUpdate, like: CosineBoxPredictor) -> CosineBoxPredictor:
+    """A new fp32 predictor holding the head (checksum and shapes checked against ``like``, the
+    model's own last layer: its feature width and, for a semantic model, its split)."""
     if head_checksum(msg.version, msg.model_id, msg.slot_names, msg.scale, msg.tensors) != msg.checksum:
         raise HeadRejected("checksum mismatch")
     need = {"cls_weight", "bbox_weight", "bbox_bias", "active"}
     if set(msg.tensors) != need:
         raise HeadRejected(f"tensors {sorted(msg.tensors)}, expected {sorted(need)}")
     w, bw, bb, act = (_unpack(msg.tensors[k]) for k in ("cls_weight", "bbox_weight", "bbox_bias", "active"))
-    n = len(msg.slot_names)
-    if tuple(w.shape) != (n, in_features) or tuple(bw.shape) != (4 * n, in_features) or tuple(bb.shape) != (4 * n,) \
+    n, d, r = len(msg.slot_names), like.in_features, like.reg_features
+    if tuple(w.shape) != (n, d) or tuple(bw.shape) != (4 * n, r) or tuple(bb.shape) != (4 * n,) \
             or tuple(act.shape) != (n,):
         raise HeadRejected(f"tensor shapes {tuple(w.shape)}, {tuple(bw.shape)}, {tuple(bb.shape)}, {tuple(act.shape)} "
-                           f"do not fit {n} slots of {in_features} features")
-    p = CosineBoxPredictor(in_features, [], novel_capacity=n - 1, scale=msg.scale)
+                           f"do not fit {n} slots of {d} features ({r} for the box regression)")
+    p = CosineBoxPredictor(d, [], novel_capacity=n - 1, scale=msg.scale, split=like.split)
     with torch.no_grad():
         p.cls_weight.copy_(w)
         p.bbox_pred.weight.copy_(bw)
@@ -86,6 +87,6 @@ def apply_head(model, msg: HeadUpdate, model_id: str, current_version: int) -> C
         raise HeadRejected(f"model id {msg.model_id} is not this robot's model {model_id}")
     if msg.version <= current_version:
         raise HeadRejected(f"version {msg.version} is not newer than the applied {current_version}")
-    p = predictor_from_head(msg, last_layer(model).in_features)
+    p = predictor_from_head(msg, last_layer(model))
     model.roi_heads.box_predictor = p  # atomic: the next frame uses the whole new head
     return p

@@ -43,9 +43,9 @@ from torch import nn
 import torch.nn.functional as F
 from torchvision.models.detection import FasterRCNN
 from torchvision.models.detection.faster_rcnn import TwoMLPHead
-from torchvision.models.detection.rpn import AnchorGenerator
+from torchvision.models.detection.rpn import AnchorGenerator, RegionProposalNetwork
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
-from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops import MultiScaleRoIAlign, roi_align
 from torchvision.ops.feature_pyramid_network import FeaturePyramidNetwork, LastLevelMaxPool
 
 from shared.vision.weights import load_imagenet_features
@@ -79,10 +79,12 @@ class DetectorConfig:
     neck: str = "single"               # "single": one map (1x1-reduced); "fpn": a pyramid over strides 8/16/32
     fpn_channels: int = 128            # neck "fpn": channels of every pyramid level
     max_size: int = 0                  # 0: square input_size x input_size; > 0: short side input_size, long <= max_size
+    semantic: int = 0                  # neck "fpn": > 0 = the last layer also sees each RoI's ImageNet 1280-d
+                                       # feature (block 18 at stride 32, RoIAligned semantic x semantic, averaged)
 
     # Fields added after the first checkpoints, with the values that build the model those had: they
     # are left out of to_dict() (so of the model id) at those values, and older models keep their id.
-    LATER_FIELDS: ClassVar[dict] = {"neck": "single", "fpn_channels": 128, "max_size": 0}
+    LATER_FIELDS: ClassVar[dict] = {"neck": "single", "fpn_channels": 128, "max_size": 0, "semantic": 0}
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()
@@ -166,9 +168,10 @@ class FPNBackbone(nn.Module):
     ``fpn`` the trained part; the output has the levels ``"0"``, ``"1"``, ``"2"`` and ``"pool"``.
     """
 
-    def __init__(self, features: nn.Sequential, out_channels: int = 128):
+    def __init__(self, features: nn.Sequential, out_channels: int = 128, semantic: bool = False):
         super().__init__()
         self.features = features
+        self.semantic = bool(semantic)
         with torch.no_grad():
             chans = [m.shape[1] for m in self._taps(features.eval(), torch.zeros(1, 3, 64, 64)).values()]
         self.fpn = FeaturePyramidNetwork(chans, out_channels, extra_blocks=LastLevelMaxPool())
@@ -188,7 +191,49 @@ class FPNBackbone(nn.Module):
         return self._taps(self.features, x)
 
     def forward(self, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
-        return self.fpn(self.taps(x))
+        taps = self.taps(x)
+        out = self.fpn(taps)
+        if self.semantic:  # ImageNet's own last layer on the stride-32 map: what its classes were read from
+            out[SEMANTIC] = self.features[len(self.features) - 1](taps[FPN_TAPS[max(FPN_TAPS)]])
+        return out
+
+
+#: Key of the ImageNet 1280-channel map in the backbone's output (``semantic`` models): read by the
+#: RoI pool for the last layer, never by the RPN.
+SEMANTIC = "semantic"
+
+
+class PyramidRPN(RegionProposalNetwork):
+    """torchvision's RPN over the pyramid levels only (the semantic map is not an anchor level)."""
+
+    def forward(self, images, features, targets=None):
+        return super().forward(images, OrderedDict((k, v) for k, v in features.items() if k != SEMANTIC), targets)
+
+
+class SemanticRoIPool(nn.Module):
+    """The pyramid's RoIAlign, plus each RoI's ImageNet feature: ``(pooled levels, (N, 1280))``.
+
+    The semantic feature is the RoI's ``size x size`` RoIAlign of the 1280-channel map, averaged:
+    ImageNet's global-average-pooled embedding restricted to the box. No parameters.
+    """
+
+    def __init__(self, levels: MultiScaleRoIAlign, size: int, stride: int = 32):
+        super().__init__()
+        self.levels, self.size, self.stride = levels, int(size), int(stride)
+
+    def forward(self, features, proposals, image_shapes):
+        pooled = self.levels(features, proposals, image_shapes)
+        sem = roi_align(features[SEMANTIC], proposals, self.size, 1.0 / self.stride, sampling_ratio=2, aligned=True)
+        return pooled, sem.mean((2, 3))
+
+
+class SemanticBoxHead(TwoMLPHead):
+    """The trained box head's 512-d output with the RoI's semantic feature appended (same keys as
+    :class:`TwoMLPHead`, so a pyramid model's weights load into it unchanged)."""
+
+    def forward(self, x):
+        pooled, sem = x
+        return torch.cat([super().forward(pooled), sem], 1)
 
 
 def feature_maps(model: FasterRCNN, x: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -240,16 +285,25 @@ class CosineBoxPredictor(nn.Module):
     """TFA's last layer: ``scale * cos(x, w_c)`` for every slot + class-specific box deltas.
 
     ``slot_names[i]`` names slot ``i`` (``""`` = unused); ``active`` masks the used slots.
+
+    ``split`` > 0 (semantic models): ``x`` is the box head's ``split`` features followed by the RoI's
+    ImageNet feature. Each part is L2-normalised on its own before the cosine (so neither swamps the
+    other), and the box deltas read the box head's part only. A row that is zero on the ImageNet
+    part scores exactly as it would without it: the base rows of a converted model
+    (:func:`add_semantic`) keep the pyramid model's detections.
     """
 
     def __init__(self, in_features: int, class_names: Sequence[str], novel_capacity: int = 10,
-                 scale: float = 20.0):
+                 scale: float = 20.0, split: int = 0):
         super().__init__()
         n = 1 + len(class_names) + int(novel_capacity)
         self.in_features = int(in_features)
+        if not 0 <= int(split) < self.in_features:
+            raise ValueError(f"split must be in 0..{self.in_features - 1}, got {split}")
+        self.split = int(split)
         self.scale = float(scale)
         self.cls_weight = nn.Parameter(torch.randn(n, in_features) * 0.01)
-        self.bbox_pred = nn.Linear(in_features, n * 4)
+        self.bbox_pred = nn.Linear(self.reg_features, n * 4)
         nn.init.normal_(self.bbox_pred.weight, std=0.001)
         nn.init.zeros_(self.bbox_pred.bias)
         self.slot_names: list[str] = [BACKGROUND, *class_names] + [""] * int(novel_capacity)
@@ -320,23 +374,35 @@ class CosineBoxPredictor(nn.Module):
         extra = int(extra)
         if extra <= 0:
             return
-        d = self.in_features
+        d, r = self.in_features, self.reg_features
         with torch.no_grad():
             w = torch.cat([self.cls_weight.data, torch.randn(extra, d) * 0.01])
-            bw = torch.cat([self.bbox_pred.weight.data, torch.zeros(extra * 4, d)])
+            bw = torch.cat([self.bbox_pred.weight.data, torch.zeros(extra * 4, r)])
             bb = torch.cat([self.bbox_pred.bias.data, torch.zeros(extra * 4)])
         self.cls_weight = nn.Parameter(w)
-        self.bbox_pred = nn.Linear(d, w.shape[0] * 4)
+        self.bbox_pred = nn.Linear(r, w.shape[0] * 4)
         self.bbox_pred.weight = nn.Parameter(bw)
         self.bbox_pred.bias = nn.Parameter(bb)
         self.slot_names += [""] * extra
         self.active = torch.cat([self.active, torch.zeros(extra, dtype=torch.bool)])
 
+    @property
+    def reg_features(self) -> int:
+        """Input width of the box regression (the box head's part of ``x``)."""
+        return self.split or self.in_features
+
+    def normalized(self, x: torch.Tensor) -> torch.Tensor:
+        """What the cosine sees of ``x``: unit length, or each part unit length with ``split``."""
+        x = x.flatten(1).float()
+        if not self.split:
+            return F.normalize(x, dim=1)
+        return torch.cat([F.normalize(x[:, :self.split], dim=1), F.normalize(x[:, self.split:], dim=1)], 1)
+
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = x.flatten(1)
-        cos = F.normalize(x, dim=1) @ F.normalize(self.cls_weight, dim=1).t()
+        cos = self.normalized(x) @ F.normalize(self.cls_weight, dim=1).t()
         logits = (self.scale * cos).masked_fill(~self.active, UNUSED_LOGIT)
-        return logits, self.bbox_pred(x)
+        return logits, self.bbox_pred(x[:, :self.reg_features])
 
 
 def imagenet_rgb_tensor(bgr: np.ndarray) -> torch.Tensor:
@@ -365,6 +431,8 @@ def build_detector(class_names: Sequence[str], novel_capacity: int = 10, config:
         return _build_fpn_detector(class_names, novel_capacity, cfg, features)
     if cfg.neck != "single":
         raise ValueError(f"neck must be 'single' or 'fpn', got {cfg.neck!r}")
+    if cfg.semantic:
+        raise ValueError("semantic features need neck 'fpn' (they are read from its stride-32 tap)")
     if cfg.backbone_stride == 16:
         features = dilate_last_stage(features)
     elif cfg.backbone_stride != 32:
@@ -414,14 +482,58 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     levels = len(FPN_TAPS) + 1  # + the max-pooled level above stride 32
     if len(cfg.anchor_sizes) != levels:
         raise ValueError(f"neck 'fpn' takes one anchor size per level: {levels} sizes, got {list(cfg.anchor_sizes)}")
-    backbone = FPNBackbone(features, cfg.fpn_channels)
+    if not 0 <= cfg.semantic <= 14:
+        raise ValueError(f"semantic must be 0 (off) or a RoIAlign size 1..14, got {cfg.semantic}")
+    backbone = FPNBackbone(features, cfg.fpn_channels, semantic=bool(cfg.semantic))
     anchors = AnchorGenerator(sizes=tuple((s,) for s in cfg.anchor_sizes),
                               aspect_ratios=(tuple(cfg.aspect_ratios),) * levels)
     roi_pool = MultiScaleRoIAlign(featmap_names=list(FPN_TAPS.values()), output_size=cfg.roi_output_size,
                                   sampling_ratio=2)
-    box_head = TwoMLPHead(cfg.fpn_channels * cfg.roi_output_size ** 2, cfg.representation_size)
-    predictor = CosineBoxPredictor(cfg.representation_size, class_names, novel_capacity, cfg.cosine_scale)
-    return _assemble(backbone, anchors, roi_pool, box_head, predictor, cfg)
+    rep = cfg.representation_size
+    head_cls = SemanticBoxHead if cfg.semantic else TwoMLPHead
+    box_head = head_cls(cfg.fpn_channels * cfg.roi_output_size ** 2, rep)
+    sem = features[len(features) - 1][0].out_channels if cfg.semantic else 0  # 1280: ImageNet's last conv
+    predictor = CosineBoxPredictor(rep + sem, class_names, novel_capacity, cfg.cosine_scale, split=rep if sem else 0)
+    model = _assemble(backbone, anchors, roi_pool, box_head, predictor, cfg)
+    model.rpn.__class__ = PyramidRPN  # same parameters and keys; it skips the semantic map
+    if cfg.semantic:  # FasterRCNN accepts only a MultiScaleRoIAlign as the pool, so it is wrapped afterwards
+        model.roi_heads.box_roi_pool = SemanticRoIPool(roi_pool, cfg.semantic)
+    return model
+
+
+def add_semantic(model: FasterRCNN, size: int = 3) -> FasterRCNN:
+    """A pyramid model whose last layer also sees each RoI's ImageNet feature (``DetectorConfig.semantic``).
+
+    Everything trained is kept; the last layer gets zero weights on the new part, so the base
+    classes and the background score exactly as before, and only the classes fine-tuned or
+    imprinted later use it. The new part needs no training: it is ImageNet's (docs/detector.md,
+    "Novel classes that keep what ImageNet knows"). The model id changes (the config does).
+    """
+    from dataclasses import replace
+
+    cfg = model.config
+    if cfg.neck != "fpn":
+        raise ValueError("add_semantic needs a pyramid model (neck 'fpn')")
+    if cfg.semantic:
+        raise ValueError(f"the model already has semantic features (size {cfg.semantic})")
+    old = last_layer(model)
+    new = build_detector([], novel_capacity=0, config=replace(cfg, semantic=int(size)),
+                         backbone_weights=model.backbone.features)
+    state = {k: v for k, v in model.state_dict().items() if not k.startswith("roi_heads.box_predictor.")}
+    new.load_state_dict(state, strict=False)
+    pred = CosineBoxPredictor(last_layer(new).in_features, [], novel_capacity=old.num_slots - 1, scale=old.scale,
+                              split=old.in_features)
+    with torch.no_grad():
+        pred.cls_weight.zero_()
+        pred.cls_weight[:, :old.in_features] = old.cls_weight
+        pred.bbox_pred.weight.copy_(old.bbox_pred.weight)
+        pred.bbox_pred.bias.copy_(old.bbox_pred.bias)
+    pred.active = old.active.clone()
+    pred.slot_names = list(old.slot_names)
+    new.roi_heads.box_predictor = pred
+    new.tuned_from = int(getattr(model, "tuned_from", 0))
+    new.meta = dict(getattr(model, "meta", {}))
+    return new.train(model.training)
 
 
 def last_layer(model: FasterRCNN) -> CosineBoxPredictor:
