@@ -127,7 +127,7 @@ def sample_rois(labels: torch.Tensor, n: int, positive_fraction: float, gen: tor
 
 def last_layer_loss(predictor: CosineBoxPredictor, features: torch.Tensor, labels: torch.Tensor,
                     reg_targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    logits, deltas = predictor(features.float())
+    logits, deltas = predictor(features)  # the predictor converts the fp16 cache once
     return fastrcnn_loss(logits, deltas, [labels], [reg_targets.float()])
 
 

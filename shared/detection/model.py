@@ -393,16 +393,20 @@ class CosineBoxPredictor(nn.Module):
 
     def normalized(self, x: torch.Tensor) -> torch.Tensor:
         """What the cosine sees of ``x``: unit length, or each part unit length with ``split``."""
-        x = x.flatten(1).float()
+        x = x.flatten(1)
         if not self.split:
-            return F.normalize(x, dim=1)
-        return torch.cat([F.normalize(x[:, :self.split], dim=1), F.normalize(x[:, self.split:], dim=1)], 1)
+            return F.normalize(x.float(), dim=1)
+        # one copy, each part divided by its own norm in place (fine-tuning runs this every step)
+        out = x.to(torch.float32, copy=True)
+        for part in (out[:, :self.split], out[:, self.split:]):
+            part.div_(part.norm(dim=1, keepdim=True).clamp_min(1e-12))
+        return out
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = x.flatten(1)
+        x = x.flatten(1)  # fp16 (the fine-tuning cache) or fp32: converted once, here
         cos = self.normalized(x) @ F.normalize(self.cls_weight, dim=1).t()
         logits = (self.scale * cos).masked_fill(~self.active, UNUSED_LOGIT)
-        return logits, self.bbox_pred(x[:, :self.reg_features])
+        return logits, self.bbox_pred(x[:, :self.reg_features].to(self.bbox_pred.weight.dtype))
 
 
 def imagenet_rgb_tensor(bgr: np.ndarray) -> torch.Tensor:
