@@ -1,8 +1,9 @@
 """Detector benchmark figures for ``make bench``: ``bench_detector() -> dict``.
 
 * ``detector_fps_320_1thread``: onboard detector (base checkpoint, BatchNorms folded as on the
-  robot) frames/s at 320 px, 1 thread; ``detector_fps_320_1thread_unfolded``: the same model
-  unfolded, measured in turns with it;
+  robot) frames/s on the camera's frames (``frame_size``: config camera.width x height, 320x320
+  by default; the model resizes them to its input), 1 thread; ``detector_fps_320_1thread_unfolded``:
+  the same model unfolded, measured in turns with it;
 * ``finetune_it_per_s``: last-layer iterations/s on cached box-head features (4 images x 128 RoIs);
 * ``full_forward_it_per_s``: the same step through full forward passes (what the cache saves);
 * ``annotation_to_detection_s``: an annotation put on Zenoh -> the robot's first detection of the
@@ -187,7 +188,7 @@ def bench_detector(quick: bool = False) -> dict:
     from shared.detection.headsync import head_message
 
     if not CHECKPOINT.exists() or not aquarium_dir().exists():
-        return {"skipped": "needs models/base/aquarium-mnv2.pt and the aquarium data set"}
+        return {"skipped": f"needs {CHECKPOINT.name} (models/base/) and the aquarium data set"}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -197,7 +198,12 @@ def bench_detector(quick: bool = False) -> dict:
         # the robot's detector folds the BatchNorms into the convs (shared.detection.model.fold_batchnorm)
         robot_model = copy.deepcopy(model)
         fold_batchnorm(robot_model)
-        folded, plain = bench_fps([robot_model, model], held, 10 if quick else 30)
+        from shared.config import load_config
+
+        cam = load_config(env={}).camera  # the robot's detector sees the camera's frames, not the photos
+        size = (cam.width, cam.height) if cam.width and cam.height else None
+        out["frame_size"] = list(size) if size else None
+        folded, plain = bench_fps([robot_model, model], held, 10 if quick else 30, size=size)
         out["detector_fps_320_1thread"] = round(folded, 2)
         out["detector_fps_320_1thread_unfolded"] = round(plain, 2)
         cached, full = bench_finetune(model, shots + held, 50 if quick else 200)

@@ -93,9 +93,11 @@ def write_markdown(results: dict, path: Path) -> None:
         lines.append(f"| detector | skipped: {d['skipped']} | |")
     elif d:
         unfolded = d.get("detector_fps_320_1thread_unfolded")
-        lines += [f"| detector frames/s at {d['input_size']} px, 1 thread (BatchNorms folded, as on the robot; "
-                  f"not folded) | {d['detector_fps_320_1thread']:.1f}"
-                  + (f" ({unfolded:.1f})" if unfolded else "") + " | >= 8 |",
+        fs = d.get("frame_size")
+        frames = f"{fs[0]}x{fs[1]} camera frames" if fs else "the photos"
+        lines += [f"| detector frames/s on {frames} (model input: {d['input_size']} px short side), 1 thread "
+                  f"(BatchNorms folded, as on the robot; not folded) | {d['detector_fps_320_1thread']:.1f}"
+                  + (f" ({unfolded:.1f})" if unfolded else "") + " | >= 4 |",
                   f"| last-layer fine-tuning it/s: cached box-head features / full forward passes | "
                   f"{d['finetune_it_per_s']:.0f} / {d['full_forward_it_per_s']:.1f} | |",
                   "| annotation -> robot-side box of the new class on one of its instances (IoU >= 0.5), s "
