@@ -150,9 +150,11 @@ def test_annotation_to_robot_detection_with_restarts(router, images, tmp_path):
             return bool(correct)
 
         if not wait_until(detected, 40, 0.3):
-            # Known gap (docs/detector.md, "Status"): the committed base model is weak (its AP is in
-            # models/base/MODEL_CARD.md; novel AP50 after fine-tuning stays below 1), so the new class
-            # is not yet reliably found where it is on held-out photos. Everything above is asserted.
+            # Known gap (docs/detector.md, "Novel classes that keep what ImageNet knows"): at the
+            # robot's threshold 0.5 the fine-tuned heads box a novel class in about 10 % of the
+            # photos showing it (novel AP50 about 8-11 from 2-3 shots), so a held-out stingray is
+            # not reliably boxed within the wait. Everything above is asserted; the rate is measured
+            # by make bench and eval fsod, not here.
             pytest.xfail(f"no {NOVEL} box on a {NOVEL} in {seq} held-out frames "
                          f"({len(found)} {NOVEL} boxes elsewhere)")
         print(f"held-out {NOVEL} photos: a box on one of them after {seq} frames "

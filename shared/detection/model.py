@@ -16,7 +16,9 @@ With ``DetectorConfig(neck="fpn")`` the backbone is :class:`FPNBackbone` instead
 ImageNet blocks' stride-8/16/32 outputs (:data:`FPN_TAPS`) through a trained feature pyramid
 (``model.backbone.fpn``), RoIs pooled from the level that fits their size, and with ``max_size``
 the input keeps its aspect (short side ``input_size``): the multi-scale base detector of the
-detector issue (docs/detector.md).
+detector issue (docs/detector.md). With ``semantic`` as well (the default model), the last layer
+also reads each RoI's ImageNet 1280-d feature (:class:`SemanticRoIPool`, :func:`add_semantic`):
+what new classes are imprinted and fine-tuned on, since the box head knows only the base classes.
 
 "Freeze all but the last layer" is :func:`freeze_all_but_last_layer` - one line.
 
@@ -524,10 +526,15 @@ def add_semantic(model: FasterRCNN, size: int = 3) -> FasterRCNN:
     new = build_detector([], novel_capacity=0, config=replace(cfg, semantic=int(size)),
                          backbone_weights=model.backbone.features)
     state = {k: v for k, v in model.state_dict().items() if not k.startswith("roi_heads.box_predictor.")}
-    new.load_state_dict(state, strict=False)
+    missing, unexpected = new.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.startswith("roi_heads.box_predictor.")]
+    if missing or unexpected:  # cannot happen for a pyramid model: the semantic parts have no parameters
+        raise ValueError(f"add_semantic: the models do not match (missing {missing[:3]}, unexpected {unexpected[:3]})")
     pred = CosineBoxPredictor(last_layer(new).in_features, [], novel_capacity=old.num_slots - 1, scale=old.scale,
                               split=old.in_features)
     with torch.no_grad():
+        # zero on the new part: the used rows score as before; an unused row keeps its random init
+        # on the box head's part (TFA's init of a new class) and learns the new part from zero
         pred.cls_weight.zero_()
         pred.cls_weight[:, :old.in_features] = old.cls_weight
         pred.bbox_pred.weight.copy_(old.bbox_pred.weight)
