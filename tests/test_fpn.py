@@ -176,8 +176,13 @@ def test_an_interrupted_fpn_run_resumes_where_it_stopped(real_data, tmp_path, mo
     assert load_checkpoint(out).meta["resumed_at"] == 2 and not resume.exists()
 
 
-def test_resume_refuses_a_missing_or_torn_state(real_data, tmp_path):
+def test_bad_semantic_flags_and_a_missing_or_torn_resume_state_are_refused(real_data, tmp_path):
     out = tmp_path / "fpn.pt"
+    with pytest.raises(SystemExit, match="--semantic must be"):  # before any training, not after it
+        _airint([*SMALL, "--no-eval", "--semantic", "99", "--out", out])
+    with pytest.raises(SystemExit, match="--semantic are for --neck fpn"):
+        _airint(["train-base", "--semantic", "3", "--max-images", "2", "--out", out])
+    assert not out.exists()
     with pytest.raises(SystemExit, match="no interrupted run"):
         _airint([*SMALL, "--no-eval", "--resume", "--out", out])
     (tmp_path / "fpn.pt.resume").write_bytes(b"\x80\x02 torn")

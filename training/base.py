@@ -110,6 +110,8 @@ def train(args) -> dict:
         raise SystemExit(f"no training photos in {dataset} ({args.train_splits}) with --other-images {args.other_images}")
     if args.semantic is None:  # on by default where it can be: the pyramid route
         args.semantic = 3 if args.neck == "fpn" else 0
+    if not 0 <= args.semantic <= 14:  # refused now, not after the training it would follow
+        raise SystemExit(f"--semantic must be 0 (off) or a RoIAlign size 1..14, got {args.semantic}")
     if args.neck == "fpn":
         if args.init or args.tune_from or args.reduce != "pca" or args.joint:
             raise SystemExit("--neck fpn trains in one stage on the frozen ImageNet maps: no --init, --tune-from, "
