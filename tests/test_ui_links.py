@@ -171,3 +171,40 @@ def test_cli_flag_and_launcher_pass_the_relays_control_to_the_ui():
     assert ui[ui.index("--link-control") + 1] == cfg.link.control
     cfg = load_config(env={"AIRINT__UI__LINK_CONTROLS": '["ugv9=127.0.0.1:9"]'})
     assert "--link-control" not in dict(service_commands(None, cfg))["ui"]   # the config's own list wins
+
+
+# -- the link control API itself, spoken to byte by byte (bad requests a client library would not send)
+def _raw(addr: str, request: bytes, timeout: float = 5.0) -> tuple[int, dict]:
+    """Send ``request`` as is; (status, JSON body) of the reply. Bounded in time: never hangs."""
+    import socket
+
+    host, port = addr.split(":")
+    with socket.create_connection((host, int(port)), timeout=timeout) as s:
+        s.sendall(request)
+        s.shutdown(socket.SHUT_WR)
+        data = b""
+        while chunk := s.recv(65536):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    return int(head.split()[1]), json.loads(body)
+
+
+@pytest.mark.parametrize("request_bytes, status, message", [
+    (b"POST /set HTTP/1.1\r\nHost: x\r\nContent-Length: ten\r\n\r\n{}", 400, "Content-Length: not a whole number"),
+    (b"POST /set HTTP/1.1\r\nHost: x\r\nContent-Length: -1\r\n\r\n{}", 400, "Content-Length: not a whole number"),
+    (b"POST /set HTTP/1.1\r\nHost: x\r\nContent-Length: 2000000\r\n\r\n{}", 400, "larger than 1000000"),
+    (b"POST /set HTTP/1.1\r\nHost: x\r\nContent-Length: 9\r\n\r\nnot json!", 400, "not JSON"),
+    (b"POST /set HTTP/1.1\r\nHost: x\r\nContent-Length: 4\r\n\r\n\"\xff\xfe\"", 400, "not JSON"),
+    (b"POST /set HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\n[]", 400, "expected a JSON object"),
+    (b"POST /nowhere HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\n{}", 404, "no such resource"),
+    (b"GET /nowhere HTTP/1.1\r\nHost: x\r\n\r\n", 404, "no such resource"),
+    (b"PUT /set HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\n{}", 405, "not allowed"),
+])
+def test_the_link_control_api_refuses_bad_requests_and_keeps_serving(link, request_bytes, status, message):
+    control, addr = link
+    before = control.settings
+    code, body = _raw(addr, request_bytes)
+    assert code == status and message in body["error"]
+    assert control.settings == before  # nothing changed
+    code, body = _raw(addr, b"GET /status HTTP/1.1\r\nHost: x\r\n\r\n")  # and it still answers
+    assert code == 200 and body["settings"] == before.to_dict() and body["changes"] == control.changes == 0

@@ -107,6 +107,10 @@ def describe(s: LinkSettings) -> str:
     return "up" + "".join(f", {p}" for p in parts if p)
 
 
+#: Largest request body the control API reads (a schedule of thousands of steps is far below it).
+MAX_BODY = 1_000_000
+
+
 class _Handler(BaseHTTPRequestHandler):
     control: LinkControl  # set on the subclass made by serve_control
 
@@ -122,14 +126,19 @@ class _Handler(BaseHTTPRequestHandler):
         self.wfile.write(data)
 
     def _body(self) -> Any:
-        n = int(self.headers.get("Content-Length") or 0)
-        if n > 1_000_000:
-            raise LinkError("body: larger than 1 MB")
+        text = (self.headers.get("Content-Length") or "0").strip()
+        if not text.isdigit():  # int() would raise, and a negative length would read until the peer closes
+            self.close_connection = True  # the body's end is unknown: no more requests on this connection
+            raise LinkError(f"Content-Length: not a whole number of bytes ({text[:40]!r})")
+        n = int(text)
+        if n > MAX_BODY:
+            self.close_connection = True  # not read: the rest of the connection is that body
+            raise LinkError(f"body: {n} bytes, larger than {MAX_BODY} (1 MB)")
         raw = self.rfile.read(n) if n else b"{}"
         try:
             return json.loads(raw)
-        except json.JSONDecodeError as e:
-            raise LinkError(f"body: not JSON ({e})") from None
+        except ValueError as e:  # not JSON, or not UTF-8 (UnicodeDecodeError)
+            raise LinkError(f"body: not JSON ({type(e).__name__}: {str(e)[:80]})") from None
 
     def do_GET(self):
         if self.path.rstrip("/") in ("", "/status"):
@@ -151,8 +160,15 @@ class _Handler(BaseHTTPRequestHandler):
             else:
                 return self._reply(404, {"error": f"no such resource {self.path}"})
         except (LinkError, TypeError) as e:
+            log.warning("link control: %s %s refused: %s", self.command, self.path[:80], e)
             return self._reply(400, {"error": str(e)})
         self._reply(200, self.control.status())
+
+    def _not_allowed(self):
+        self._reply(405, {"error": f"method {self.command} not allowed: GET /status, POST /set|/reset|/schedule, "
+                                   f"DELETE /schedule"})
+
+    do_PUT = do_PATCH = _not_allowed
 
     def do_DELETE(self):
         if self.path.rstrip("/") == "/schedule":
