@@ -486,6 +486,14 @@ BAD_IMPORTS = [
      "classes", "no class names"),
     ([("annotations", upload("a.xml", b"<x/>")), A_JPG], "annotations", "COCO .json file or YOLO .txt"),
     ([A_JPG], "annotations", "required"),
+    ([("annotations", upload("a.txt", b"0 0.5 0.5 0.1 0.1 \xff")), ("classes", upload("n.txt", b"crab")), A_JPG],
+     "annotations", "not UTF-8"),
+    ([("annotations", upload("a.txt", b"0 0.5 0.5 0.1 0.1")), ("classes", upload("n.txt", b"cr\xffab")), A_JPG],
+     "classes", "not UTF-8"),
+    ([("annotations", upload("a.txt", b"0 0.5 0.5 0.1 0.1")), ("classes", upload("n.txt", b"crab\n" * 300_000)),
+      A_JPG], "classes", "more than 1048576 bytes"),
+    ([coco_file(), ("images", upload("a.jpg", make_jpeg(200, 100, seed=9))), ("images", upload("a.jpg", make_jpeg(200, 100, seed=9)))],
+     "images", "uploaded twice"),
 ]
 
 
@@ -500,6 +508,22 @@ def test_a_bad_import_is_refused_naming_the_place_and_writes_nothing(client, sto
     assert counts(store) == before and publisher.annotations_sent == []
     imported = store.root / "images" / IMPORT_ROBOT
     assert not imported.exists() or not any(imported.iterdir())       # no image file left behind
+
+
+@pytest.mark.parametrize("limit, files, field", [
+    ("MAX_ANNOTATION_BYTES", lambda: [coco_file(), A_JPG], "annotations"),
+    ("MAX_JPEG_BYTES", lambda: [coco_file(), A_JPG], "images"),
+])
+def test_an_oversized_import_file_is_refused_unread(client, store, publisher, monkeypatch, limit, files, field):
+    """The caps (32 MB an annotation file, 8 MB an image), lowered here so that the test stays small."""
+    from services.annotator_ui import routers
+
+    monkeypatch.setattr(routers, limit, 100)
+    before = counts(store)
+    r = client.post("/api/import", files=files())
+    assert r.status_code == 422, r.text
+    assert any(e["loc"][:2] == ["body", field] and "more than 100 bytes" in e["msg"] for e in r.json()["detail"])
+    assert counts(store) == before and publisher.annotations_sent == []
 
 
 # ---------------------------------------------------------------------------------------------

@@ -189,6 +189,8 @@ IMPORT_DOC = """Add annotations made elsewhere, with their images. **multipart/f
   With YOLO, an uploaded image without a label file is an image without objects.
 * `classes` (file, YOLO only): class names, one a line; line *k* (from 0) is class *k*.
 
+Text files must be UTF-8; an annotation file may have at most 32 MB, the class names 1 MB.
+
 Every box follows the rules of a verdict (inside the image, positive area, at most 50 per image,
 labels 1-64 printable characters). Everything is checked first and then written in one
 transaction, so a bad file changes nothing (422, the message names the file, line or field).
@@ -228,15 +230,25 @@ def _read_uploads(images: list[UploadFile]) -> dict[str, tuple[bytes, str, tuple
     return out
 
 
+#: Largest annotation file (one COCO JSON of tens of thousands of boxes is a few MB) and class-names file read.
+MAX_ANNOTATION_BYTES = 32 * 1024 * 1024
+MAX_CLASSES_BYTES = 1024 * 1024
+
+
+def _read_text(f: UploadFile, field: str, limit: int) -> str:
+    """The upload as UTF-8 text, read at most ``limit`` + 1 bytes: a larger or non-UTF-8 file is refused."""
+    raw = f.file.read(limit + 1)
+    if len(raw) > limit:
+        raise FormatError(f"{field} {f.filename!r}", f"more than {limit} bytes")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise FormatError(f"{field} {f.filename!r}", "not UTF-8 text") from None
+
+
 def _parse_annotation_files(files: list[UploadFile], classes_file: UploadFile | None,
                             uploads: dict) -> tuple[str, list[ParsedImage]]:
-    texts = []
-    for f in files:
-        raw = f.file.read()
-        try:
-            texts.append((f.filename or "annotations", raw.decode("utf-8-sig")))
-        except UnicodeDecodeError:
-            raise FormatError(f"annotations {f.filename!r}", "not UTF-8 text") from None
+    texts = [(f.filename or "annotations", _read_text(f, "annotations", MAX_ANNOTATION_BYTES)) for f in files]
     if len(texts) == 1 and (texts[0][0].lower().endswith(".json") or texts[0][1].lstrip().startswith("{")):
         try:
             data = json.loads(texts[0][1])
@@ -247,7 +259,7 @@ def _parse_annotation_files(files: list[UploadFile], classes_file: UploadFile | 
         raise FormatError("annotations", "expected one COCO .json file or YOLO .txt label files")
     if classes_file is None:
         raise FormatError("classes", "YOLO labels need a class-names file (one name a line)")
-    names = formats.parse_names(classes_file.file.read().decode("utf-8-sig", errors="replace"))
+    names = formats.parse_names(_read_text(classes_file, "classes", MAX_CLASSES_BYTES))
     parsed, stems = [], set()
     for name, text in texts:
         stem = PurePosixPath(name.replace("\\", "/")).stem
