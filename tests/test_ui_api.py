@@ -564,6 +564,22 @@ def test_the_websocket_pushes_new_scenes_verdicts_and_status(client, store):
         assert (m["scene_id"], m["verdict"]) == (ids[2], "uninteresting")
 
 
+def test_the_websocket_ignores_whatever_a_client_sends_and_keeps_pushing(client, store):
+    """The live view only pushes; client messages (pings, garbage, binary, large) are read and dropped."""
+    add_scenes(store, 1)
+    with client.websocket_connect("/ws") as ws:
+        assert ws.receive_json()["type"] == "hello"
+        ws.send_text("not json {")
+        ws.send_bytes(b"\xff\x00" * 1000)
+        ws.send_json({"type": "verdict", "scene_id": "nope", "verdict": "interesting"})  # no commands here
+        ws.send_text("x" * 200_000)
+        add_scenes(store, 1, start=2)
+        seen = set()
+        while "scene" not in seen or "status" not in seen:
+            seen.add(ws.receive_json()["type"])
+    assert counts(store)["verdicts"] == 0  # the JSON that looked like a verdict did nothing
+
+
 # ---------------------------------------------------------------------------------------------
 # Restart
 # ---------------------------------------------------------------------------------------------
