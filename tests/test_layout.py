@@ -124,3 +124,16 @@ def test_building_the_parser_imports_no_torch_opencv_or_zenoh():
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ""
+
+
+def test_every_test_is_bounded_in_time(request):
+    """No test can hang the suite: pytest-timeout is installed (requirements-dev.txt) and on (pyproject)."""
+    import importlib.util
+    import tomllib
+
+    root = Path(__file__).resolve().parent.parent
+    opts = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    assert 0 < float(opts["timeout"]) <= 900
+    assert importlib.util.find_spec("pytest_timeout") is not None
+    assert "pytest-timeout==" in (root / "requirements-dev.txt").read_text()
+    assert float(request.config.getini("timeout")) == float(opts["timeout"])  # the plugin read it
