@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 import signal
 import time
 
@@ -93,7 +94,9 @@ def filter_args(endpoint, state_dir, *extra):
             "--threshold-mode", "fixed", "--threshold", "0.0", *extra]
 
 
-def camera_args(endpoint, source, fps=8, loop=False):
+# The product's camera rate. At 8 frames/s a loaded two-core machine made the filter skip frames (it
+# scores the latest one), and these tests count scored and selected frames.
+def camera_args(endpoint, source, fps=5, loop=False):
     return ["robot", "camera", "--robot-id", ROBOT, "--connect", endpoint, "--source", str(source),
             "--fps", str(fps), "--loop" if loop else "--no-loop"]
 
@@ -230,8 +233,10 @@ def test_outbox_survives_filter_kill(router, frames_dir, tmp_path):
         assert filt.wait_for_output("outbox holds", 60), filt.output
         assert base.wait(lambda: base.filter_counter("outbox_count") == 0, 60), filt.output
         delivered = {s.seq for s in base.received}
-        assert len(delivered) == selected and waiting <= delivered
-        assert f"outbox holds {selected} scenes" in filt.output
+        # `selected` was read from a status message before the kill: the filter may have selected
+        # (and stored) more since. The restarted outbox says how many it kept; every one arrives.
+        held = int(re.search(r"outbox holds (\d+) scenes", filt.output).group(1))
+        assert held >= selected and len(delivered) == held and waiting <= delivered
     finally:
         filt.stop()
         base.close()
