@@ -27,7 +27,7 @@ import torch
 
 from shared.detection.data import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
                             predict_from_cache, transformed_input)
-from shared.detection.model import (DetectorConfig, add_semantic, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
+from shared.detection.model import (MAX_SEMANTIC, DetectorConfig, add_semantic, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
                              run_blocks, save_checkpoint, set_pca_reduction, stored_key)
 from shared.paths import aquarium_dir
 from training.loop import lr_schedule, take_step
@@ -110,8 +110,8 @@ def train(args) -> dict:
         raise SystemExit(f"no training photos in {dataset} ({args.train_splits}) with --other-images {args.other_images}")
     if args.semantic is None:  # on by default where it can be: the pyramid route
         args.semantic = 3 if args.neck == "fpn" else 0
-    if not 0 <= args.semantic <= 14:  # refused now, not after the training it would follow
-        raise SystemExit(f"--semantic must be 0 (off) or a RoIAlign size 1..14, got {args.semantic}")
+    if not 0 <= args.semantic <= MAX_SEMANTIC:  # refused now, not after the training it would follow
+        raise SystemExit(f"--semantic must be 0 (off) or a RoIAlign size 1..{MAX_SEMANTIC}, got {args.semantic}")
     if args.neck == "fpn":
         if args.init or args.tune_from or args.reduce != "pca" or args.joint:
             raise SystemExit("--neck fpn trains in one stage on the frozen ImageNet maps: no --init, --tune-from, "

@@ -203,6 +203,8 @@ class FPNBackbone(nn.Module):
 #: Key of the ImageNet 1280-channel map in the backbone's output (``semantic`` models): read by the
 #: RoI pool for the last layer, never by the RPN.
 SEMANTIC = "semantic"
+#: Largest RoIAlign size of the semantic feature (the stride-32 map of a 448-px input is 14 cells high).
+MAX_SEMANTIC = 14
 
 
 class PyramidRPN(RegionProposalNetwork):
@@ -488,8 +490,8 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     levels = len(FPN_TAPS) + 1  # + the max-pooled level above stride 32
     if len(cfg.anchor_sizes) != levels:
         raise ValueError(f"neck 'fpn' takes one anchor size per level: {levels} sizes, got {list(cfg.anchor_sizes)}")
-    if not 0 <= cfg.semantic <= 14:
-        raise ValueError(f"semantic must be 0 (off) or a RoIAlign size 1..14, got {cfg.semantic}")
+    if not 0 <= cfg.semantic <= MAX_SEMANTIC:
+        raise ValueError(f"semantic must be 0 (off) or a RoIAlign size 1..{MAX_SEMANTIC}, got {cfg.semantic}")
     backbone = FPNBackbone(features, cfg.fpn_channels, semantic=bool(cfg.semantic))
     anchors = AnchorGenerator(sizes=tuple((s,) for s in cfg.anchor_sizes),
                               aspect_ratios=(tuple(cfg.aspect_ratios),) * levels)
