@@ -137,3 +137,20 @@ def test_every_test_is_bounded_in_time(request):
     assert importlib.util.find_spec("pytest_timeout") is not None
     assert "pytest-timeout==" in (root / "requirements-dev.txt").read_text()
     assert float(request.config.getini("timeout")) == float(opts["timeout"])  # the plugin read it
+
+
+def test_every_websocket_receive_in_the_tests_is_bounded():
+    """Websocket tests open their socket through ``live_socket`` (tests/test_ui_api.py), whose receives
+    time out; a bare ``websocket_connect`` elsewhere would wait forever for a push that never comes."""
+    here = Path(__file__).resolve()
+    bare = []
+    for path in sorted(here.parent.rglob("*.py")):
+        if path == here:
+            continue
+        func = ""
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if line.lstrip().startswith("def "):
+                func = line.split("def ", 1)[1].split("(", 1)[0]
+            if "websocket_connect(" in line and not (path.name == "test_ui_api.py" and func == "live_socket"):
+                bare.append(f"{path.name}:{n} (in {func or 'module'})")
+    assert bare == [], bare

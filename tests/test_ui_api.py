@@ -5,10 +5,12 @@ published), idempotent verdicts, import/export, and persistence across a restart
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import time
 
+import anyio
 import pytest
 from fastapi.testclient import TestClient
 
@@ -46,6 +48,27 @@ def publisher():
 def client(store, publisher):
     with TestClient(create_app(store, publisher, LiveSettings(poll_s=0.05, status_period_s=0.2))) as c:
         yield c
+
+
+WS_RECEIVE_TIMEOUT_S = 10.0
+
+
+@contextlib.contextmanager
+def live_socket(client, path="/ws", timeout=WS_RECEIVE_TIMEOUT_S):
+    """``client.websocket_connect(path)`` whose every receive fails after ``timeout`` seconds.
+
+    Starlette's test session waits on its queue forever, so a push that never comes would hang
+    the test until the suite's per-test timeout; this names the wait instead (TimeoutError).
+    """
+    with client.websocket_connect(path) as ws:
+        queue = ws._send_rx  # starlette.testclient: the app's outgoing messages
+
+        async def one():
+            with anyio.fail_after(timeout):
+                return await queue.receive()
+
+        ws.receive = lambda: ws.portal.call(one)
+        yield ws
 
 
 def add_scenes(store, n=3, robot="robot1", start=1):
@@ -548,7 +571,7 @@ def test_status_panel(client, store):
 
 def test_the_websocket_pushes_new_scenes_verdicts_and_status(client, store):
     add_scenes(store, 1)
-    with client.websocket_connect("/ws") as ws:
+    with live_socket(client) as ws:
         hello = ws.receive_json()
         assert hello["type"] == "hello" and hello["cursor"]["scene"] == 1
         ids = add_scenes(store, 1, start=2)
@@ -567,7 +590,7 @@ def test_the_websocket_pushes_new_scenes_verdicts_and_status(client, store):
 def test_the_websocket_ignores_whatever_a_client_sends_and_keeps_pushing(client, store):
     """The live view only pushes; client messages (pings, garbage, binary, large) are read and dropped."""
     add_scenes(store, 1)
-    with client.websocket_connect("/ws") as ws:
+    with live_socket(client) as ws:
         assert ws.receive_json()["type"] == "hello"
         ws.send_text("not json {")
         ws.send_bytes(b"\xff\x00" * 1000)
@@ -578,6 +601,17 @@ def test_the_websocket_ignores_whatever_a_client_sends_and_keeps_pushing(client,
         while "scene" not in seen or "status" not in seen:
             seen.add(ws.receive_json()["type"])
     assert counts(store)["verdicts"] == 0  # the JSON that looked like a verdict did nothing
+
+
+def test_a_websocket_receive_in_these_tests_fails_instead_of_hanging(store, publisher):
+    """The bound the websocket tests rely on: a receive with nothing to receive raises in time."""
+    quiet = LiveSettings(poll_s=30.0, status_period_s=30.0)
+    with TestClient(create_app(store, publisher, quiet)) as c, live_socket(c, timeout=0.5) as ws:
+        assert ws.receive_json()["type"] == "hello"
+        t0 = time.monotonic()
+        with pytest.raises(TimeoutError):
+            ws.receive_json()
+        assert time.monotonic() - t0 < 5.0
 
 
 # ---------------------------------------------------------------------------------------------
