@@ -5,6 +5,7 @@ from __future__ import annotations
 import sqlite3
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import pytest
@@ -19,6 +20,7 @@ from services.annotator_ui.publisher import FeedbackSync, Redelivery, ZenohPubli
 from services.annotator_ui.routers import LiveSettings
 from services.base import inbox
 from services.base.store import Store
+from tests.badinput import bad_payloads
 from tests.basestation import base_cfg, make_scene
 
 pytestmark = pytest.mark.zenoh
@@ -161,25 +163,31 @@ def test_robot_status_and_liveliness_reach_the_status_panel(base):
 
 
 def test_malformed_messages_on_every_key_are_survived(base):
+    """Every kind of bad payload on the scene, status and trainer-status keys: each counted once, the
+    inbox lives, nothing half is stored, and a good scene afterwards is stored and acked."""
     bad_token = base.robot.liveliness().declare_token("airint/alive/not-a-service-key")
-    junk = [b"", b"\xc1", msgpack.packb({"v": 1, "type": "scene", "robot": ROBOT})]
-    for payload in junk:
+    scene_key_bad = {"incomplete": msgpack.packb({"v": 1, "type": "scene", "robot": ROBOT}),
+                     **bad_payloads(make_scene(ROBOT, 1).encode())}
+    status_bad = bad_payloads(Status(ROBOT, "filter", time.time(), 1.0, {"sent": 1}).encode())
+    trainer_bad = bad_payloads(protocol.TrainerStatus(time.time(), "idle").encode())
+    for payload in scene_key_bad.values():
         put(base.robot, KEYS.scene(ROBOT, 1), payload, "scene")
+    for payload in status_bad.values():
         put(base.robot, KEYS.status(ROBOT), payload, "status")
-        if hasattr(protocol, "TrainerStatus"):
-            put(base.robot, KEYS.trainer_status(), payload, "status")
+    for payload in trainer_bad.values():
+        put(base.robot, KEYS.trainer_status(), payload, "status")
     put(base.robot, "airint/robot1/scene/not-a-number", make_scene(ROBOT, 1).encode(), "scene")
     put(base.robot, KEYS.scene(ROBOT, 99), make_scene(ROBOT, 1).encode(), "scene")   # key and message disagree
     base.send(make_scene(ROBOT, 7))                                                     # and then a good one
     assert wait_until(lambda: (7, True) in base.acks, 10), base.acks
     assert base.acks == [(7, True)]
-    expected = {"bad_scene": 5, "bad_status": 3, "bad_liveliness": 1}
-    if hasattr(protocol, "TrainerStatus"):
-        expected["bad_trainer_status"] = 3
+    expected = {"bad_scene": len(scene_key_bad) + 2, "bad_status": len(status_bad),
+                "bad_trainer_status": len(trainer_bad), "bad_liveliness": 1}
     assert wait_until(lambda: all(base.inbox_counters().get(k) == v for k, v in expected.items()), 10), \
         base.inbox_counters()
     assert base.inbox.is_alive()
     assert [s["seq"] for s in base.client.get("/api/scenes").json()["scenes"]] == [7]
+    assert not list(Path(base.cfg.base.data_dir).rglob("*.tmp"))    # nothing half-written
     bad_token.undeclare()
 
 
@@ -225,8 +233,7 @@ def test_unacked_feedback_is_resent_oldest_first_until_acked(base):
         assert wait_until(lambda: collect(0) and all([f.fseq for f in got].count(n) >= 2 for n in (1, 2, 3)), 10)
         assert {f.id: f.fseq for f in got} == {"v1": 1, "v2": 2, "v3": 3}   # live, then re-sent until acked
         epoch = base.store.feedback_epoch
-        garbage = [b"", b"\xc1\xc1", FeedbackAck(ROBOT, 2, epoch).encode()[:-2], SceneAck(ROBOT, 2).encode(),
-                   b"\x92" + b"\xff" * (9 * 1024 * 1024)]          # empty, msgpack garbage, truncated, wrong type, oversized
+        garbage = list(bad_payloads(FeedbackAck(ROBOT, 2, epoch).encode()).values())
         for g in garbage:
             put(base.robot, KEYS.feedback_ack(ROBOT), g, "control")
         put(base.robot, KEYS.feedback_ack(ROBOT), FeedbackAck(ROBOT, 3, "another-log").encode(), "control")

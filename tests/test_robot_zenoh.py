@@ -15,6 +15,7 @@ from shared.wire.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
 from shared.wire.protocol import (Detections, Feedback, FeedbackAck, FrameScore, Keys, ProtocolError, Scene, SceneAck,
                                   Status, decode)
+from tests.badinput import bad_payloads
 from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -179,6 +180,13 @@ def test_malformed_payloads_on_every_key_are_survived(router, frames_dir, tmp_pa
                                                                            len(garbage) + 5), 10), base.latest_status
         assert base.filter_counter("feedback_fseq") == 0
         assert filt.alive()
+        # frames one at a time (a latest-wins slot): each of the six kinds is counted before the next
+        good_frame = Frame(ROBOT, 0, time.time(), cv2.imencode(".jpg", np.zeros((32, 32, 3), np.uint8))[1].tobytes(),
+                           32, 32).encode()
+        for kind, bad in bad_payloads(good_frame, ROBOT).items():
+            before = base.filter_counter("bad_frame")
+            put(base.session, KEYS.frame(ROBOT), bad, "frame")
+            assert base.wait(lambda: base.filter_counter("bad_frame") == before + 1, 10), (kind, filt.output)
         # good detections afterwards are fused: the camera's frames are selected by memory and detector
         for seq in range(12):
             put(base.session, KEYS.detections(ROBOT), dataclasses.replace(det, seq=seq).encode(), "status")

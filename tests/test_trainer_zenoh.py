@@ -29,6 +29,7 @@ from shared.wire.protocol import (Annotation, Detections, Frame, HeadUpdate, Key
                              decode)
 from services.base.trainer import TrainerCore, run as run_trainer
 from services.robot.detector import OnboardDetector, run as run_detector
+from tests.badinput import OVERSIZED, bad_payloads
 from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -199,14 +200,6 @@ def test_a_new_class_first_head_comes_after_the_warmup_steps(router, images, tmp
 
 # -- bad input: real service processes, every subscribed key, every kind of bad payload --------
 STATUS_FAST = {"AIRINT__RUNTIME__STATUS_PERIOD_S": "0.2", "AIRINT__TRAINER__STATUS_PERIOD_S": "0.2"}
-OVERSIZED = b"\x92" + b"\xff" * (9 * 1024 * 1024)     # > MAX_PAYLOAD_BYTES, refused before unpacking
-
-
-def bad_payloads(good: bytes) -> dict[str, bytes]:
-    """The bad-input kinds of issue 5, for a key whose valid message is ``good``."""
-    return {"empty": b"", "garbage": b"\xc1", "truncated": good[:-7], "wrong_type": SceneAck(ROBOT, 1).encode(),
-            "version_99": msgpack.packb({**msgpack.unpackb(good), "v": 99}, use_bin_type=True),
-            "oversized": OVERSIZED}
 
 
 class StatusProbe:

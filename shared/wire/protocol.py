@@ -561,7 +561,8 @@ def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
         data = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=MAX_PAYLOAD_BYTES,
                                max_str_len=64 * 1024, max_array_len=4096, max_map_len=1024)
     except Exception as e:  # msgpack raises several unrelated types for truncated/garbage input
-        raise ProtocolError(f"not a msgpack message: {type(e).__name__}: {e}") from None
+        why = str(e) or f"invalid msgpack bytes (the payload starts {payload[:8].hex()})"  # FormatError says nothing
+        raise ProtocolError(f"not a msgpack message: {type(e).__name__}: {why}") from None
     if not isinstance(data, dict):
         raise ProtocolError(f"expected a msgpack map, got {type(data).__name__}")
     version = data.get("v")
