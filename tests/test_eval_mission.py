@@ -118,6 +118,23 @@ def test_bandwidth_ratios():
     assert "link_bytes" not in bandwidth(10, 100, {}, 1, 10)
 
 
+def test_link_bytes_are_split_by_key_and_the_rest_of_each_direction_is_zenoh_s_own():
+    keys = {"scene": {"direction": "up", "key": "airint/r/scene/**", "messages": 10, "bytes": 1_000_000},
+            "status": {"direction": "up", "key": "airint/r/status", "messages": 100, "bytes": 50_000},
+            "head": {"direction": "down", "key": "airint/model/head", "messages": 2, "bytes": 30_000}}
+    link = {"bytes_delivered": 1_400_000, "bytes_up": 1_100_000, "bytes_down": 300_000}
+    b = bandwidth(1000, 20_000_000, {}, 10, 990_000, link, keys, {"head_reply_bytes": 15_000})
+    rows = {(r["direction"], r["name"]): r["bytes"] for r in b["link_by_key"]}
+    assert rows[("up", "framing, declarations, keep-alive, ping")] == 50_000
+    assert rows[("down", "head (query replies)")] == 15_000
+    assert rows[("down", "framing, declarations, keep-alive, ping")] == 255_000
+    assert sum(rows.values()) == link["bytes_delivered"]
+    assert b["link_to_scene_bytes"] == pytest.approx(1_400_000 / 990_000)
+    text = markdown_tables([{"name": "run", "params": {}, "responsivity": {}, "bandwidth": b, "ap": [], "delays": []}])
+    assert "1.41 × the scenes' JPEG bytes (budget ≤ 1.3: **not met**)" in text["link_by_key"]
+    assert "| run | up | scene | `airint/r/scene/**` | 10 | 1000.0 | 71.4% |" in text["link_by_key"]
+
+
 def test_detection_delay_is_the_first_informed_detection_after_the_verdict():
     decisions = [
         {"verdict": "uninteresting", "boxes": [], "decided": 5.0, "scene_id": 1, "frame_seq": 3},
@@ -257,6 +274,12 @@ def test_quick_mission_end_to_end(tmp_path):
     bw = res["bandwidth"]
     assert bw["frames"] == whole["frames"] and 0 < bw["scenes_stored"] < bw["frames"]
     assert 0 < bw["byte_ratio"] < 1 and bw["link_bytes"] > bw["scene_bytes"] * 0.5
+    # the link's bytes by key: every byte accounted for, the scenes the most of them
+    by_key = {(r["direction"], r["name"]): r for r in bw["link_by_key"]}
+    assert sum(r["bytes"] for r in by_key.values()) == bw["link_bytes"]
+    assert by_key[("up", "scene")]["bytes"] >= bw["scene_bytes"] and by_key[("up", "status")]["messages"] > 10
+    assert max(by_key.values(), key=lambda r: r["bytes"])["name"] == "scene"
+    assert (out / "link_by_key.md").read_text().count("| clean-k1-s0 |") == len(by_key) + 1
     assert res["verdicts"]["interesting"] + res["verdicts"]["uninteresting"] > 0
     assert res["scored_fraction"] > 0.5
     if res["params"]["detector"]:

@@ -142,9 +142,34 @@ def responsivity(gt: Sequence[int], scores: Mapping[str, np.ndarray], deltas: Se
 # ---------------------------------------------------------------------------------------------
 # Bandwidth (the paper's Table IV)
 # ---------------------------------------------------------------------------------------------
+#: Issue 17's budget: everything that crosses the radio link, at most this many times the scenes' JPEG bytes.
+LINK_BUDGET = 1.3
+
+
+def link_by_key(link: Mapping, keys: Mapping[str, Mapping], detector: Mapping | None = None) -> list[dict]:
+    """The link's bytes split by what carried them: one row per key expression (payload bytes, as
+    counted where they arrived), head query replies (the detector's ``head_reply_bytes``) and the
+    rest of each direction (zenoh's framing, declarations, keep-alives, liveliness and the routers'
+    ping), from the emulator's ``bytes_up`` / ``bytes_down``."""
+    rows = [{"name": name, "direction": k["direction"], "key": k["key"], "messages": int(k["messages"]),
+             "bytes": int(k["bytes"])} for name, k in sorted(keys.items(), key=lambda kv: (kv[1]["direction"], kv[0]))]
+    replies = int((detector or {}).get("head_reply_bytes", 0))
+    if replies:
+        rows.append({"name": "head (query replies)", "direction": "down", "key": "", "messages": None, "bytes": replies})
+    for direction in ("up", "down"):
+        total = link.get(f"bytes_{direction}")
+        if total is None:
+            continue
+        payload = sum(r["bytes"] for r in rows if r["direction"] == direction)
+        rows.append({"name": "framing, declarations, keep-alive, ping", "direction": direction, "key": "",
+                     "messages": None, "bytes": max(0, int(total) - payload)})
+    return rows
+
+
 def bandwidth(frames: int, frame_bytes: int, counters: Mapping, scenes_stored: int, scene_bytes: int,
-              link: Mapping | None = None) -> dict:
-    """Scenes and bytes that crossed the link against every camera frame."""
+              link: Mapping | None = None, link_keys: Mapping | None = None, detector: Mapping | None = None) -> dict:
+    """Scenes and bytes that crossed the link against every camera frame (and, with ``link_keys``,
+    the link's bytes by key expression against :data:`LINK_BUDGET`)."""
     sent = int(counters.get("sent", 0))
     out = {"frames": int(frames), "frames_scored": int(counters.get("frames_scored", 0)),
            "frames_skipped": int(counters.get("frames_skipped", 0)),
@@ -157,6 +182,9 @@ def bandwidth(frames: int, frame_bytes: int, counters: Mapping, scenes_stored: i
         out["link_bytes"] = int(link.get("bytes_delivered", 0))
         out["link_bytes_dropped"] = int(link.get("bytes_dropped", 0))
         out["link_byte_ratio"] = out["link_bytes"] / frame_bytes if frame_bytes else 0.0
+        out["link_to_scene_bytes"] = out["link_bytes"] / scene_bytes if scene_bytes else None
+        if link_keys:
+            out["link_by_key"] = link_by_key(link, link_keys, detector)
     return out
 
 
@@ -235,7 +263,8 @@ def analyse_run(run: Mapping, deltas: Sequence[float] = DEFAULT_DELTAS, random_d
             "score_coverage": score_coverage(run["scores"], frames, run.get("counters", {}).get("frames_scored", 0)),
             "responsivity": resp,
             "bandwidth": bandwidth(frames, run.get("frame_bytes", 0), run.get("counters", {}),
-                                   run.get("scenes_stored", 0), run.get("scene_bytes", 0), run.get("link")),
+                                   run.get("scenes_stored", 0), run.get("scene_bytes", 0), run.get("link"),
+                                   run.get("link_keys"), run.get("detector_counters")),
             "verdicts": verdicts,
             "ap": list(run.get("ap", [])),
             "delays": detection_delays(decisions, run.get("detections", []), novel, run.get("frame_truth"))
@@ -289,6 +318,24 @@ def markdown_tables(results: Sequence[Mapping], deltas: Sequence[float] = DEFAUL
                      f"| {b['scene_bytes'] / 1e6:.2f} | {b['byte_ratio']:.3f} | {link} |")
     bw = "\n".join(lines)
 
+    lines = ["| run | direction | what | key expression | messages | kB | share of link bytes |",
+             "|---|---|---|---|---:|---:|---:|"]
+    for r in results:
+        b = r["bandwidth"]
+        if "link_by_key" not in b:
+            continue
+        for row in b["link_by_key"]:
+            share = row["bytes"] / b["link_bytes"] if b["link_bytes"] else 0.0
+            msgs = "" if row["messages"] is None else row["messages"]
+            key = f"`{row['key']}`" if row["key"] else ""
+            lines.append(f"| {r['name']} | {row['direction']} | {row['name']} | {key} "
+                         f"| {msgs} | {row['bytes'] / 1e3:.1f} | {share:.1%} |")
+        ratio = b.get("link_to_scene_bytes")
+        verdict = "–" if ratio is None else f"{ratio:.2f} × the scenes' JPEG bytes (budget ≤ {LINK_BUDGET}: " + \
+            ("met" if ratio <= LINK_BUDGET else "**not met**") + ")"
+        lines.append(f"| {r['name']} | both | **link total** | | | {b['link_bytes'] / 1e3:.1f} | {verdict} |")
+    by_key = "\n".join(lines) if len(lines) > 2 else ""
+
     lines = ["| run | t (s) | head version | novel AP | novel AP50 | per class AP50 |", "|---|---:|---:|---:|---:|---|"]
     for r in results:
         if not r["ap"]:
@@ -315,7 +362,7 @@ def markdown_tables(results: Sequence[Mapping], deltas: Sequence[float] = DEFAUL
                          f"| {_f(d['delay_s'], 1)} | {d['head_version'] if d['head_version'] is not None else '–'} "
                          f"| {right} | {_f(d.get('on_object_delay_s'), 1)} | {share} |")
     delays = "\n".join(lines)
-    return {"responsivity": resp, "bandwidth": bw, "detector": det, "delays": delays}
+    return {"responsivity": resp, "bandwidth": bw, "link_by_key": by_key, "detector": det, "delays": delays}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -474,6 +521,11 @@ def write_report(out: str | Path, runs: Sequence[Mapping], deltas: Sequence[floa
                "score max(memory, confidence of a human-informed class). A random score is shown beside them: "
                "this metric is generous to noisy scores (docs/design.md).\n", tables["responsivity"] + "\n",
                "## Bandwidth (Table IV)\n", tables["bandwidth"] + "\n",
+               "### The link's bytes by key expression\n" if tables["link_by_key"] else "",
+               "Payload bytes per key, counted where they arrived (a client on each router subscribed to the "
+               "expressions the far side's services already subscribe to); the rest of each direction is zenoh's "
+               "own traffic. Scenes are compared by their JPEG bytes.\n" if tables["link_by_key"] else "",
+               tables["link_by_key"] + "\n" if tables["link_by_key"] else "",
                "## Robot detector: novel-class AP over mission time\n", tables["detector"] + "\n",
                "## Annotation → first robot-side detection\n", tables["delays"] + "\n",
                "## Operator\n",

@@ -140,6 +140,48 @@ class Monitor:
         self.session.close()
 
 
+class LinkTap:
+    """Payload bytes and messages per key expression that crossed the link, counted where they
+    arrive: a zenoh client on each side's router subscribed to ``Keys.crossing`` of that side's
+    incoming direction (expressions the far side's services subscribe to anyway, so the tap adds
+    no traffic to the link). The callbacks only add two integers."""
+
+    def __init__(self, cfg, robot_endpoint: str, base_endpoint: str, robot: str):
+        from shared.wire.bus import open_session
+        from shared.wire.protocol import Keys
+
+        self.lock = threading.Lock()
+        self.counts: dict[str, list] = {}            # name -> [direction, key, messages, bytes]
+        self.sessions, self.subs = [], []
+        for endpoint, arriving in ((base_endpoint, "up"), (robot_endpoint, "down")):
+            session = open_session(cfg.zenoh, connect=[endpoint])
+            self.sessions.append(session)
+            for name, (direction, key) in Keys(cfg.bus.prefix).crossing(robot).items():
+                if direction == arriving:
+                    self.counts[name] = [direction, key, 0, 0]
+                    self.subs.append(session.declare_subscriber(key, self._on(name)))
+
+    def _on(self, name: str):
+        def cb(sample) -> None:
+            n = len(sample.payload)
+            with self.lock:
+                row = self.counts[name]
+                row[2] += 1
+                row[3] += n
+        return cb
+
+    def snapshot(self) -> dict[str, dict]:
+        with self.lock:
+            return {name: {"direction": d, "key": k, "messages": m, "bytes": b}
+                    for name, (d, k, m, b) in self.counts.items()}
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        for s in self.sessions:
+            s.close()
+
+
 def _http_json(url: str, timeout: float = 2.0):
     with urllib.request.urlopen(url, timeout=timeout) as r:
         return json.loads(r.read())
@@ -215,7 +257,7 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
     def start(name: str, *args: str) -> None:
         procs.start(name, cli_command(config, *args))
 
-    monitor = operator = None
+    monitor = operator = tap = None
     stop_operator = threading.Event()
     op_thread = None
     record: dict = {"name": name, "params": {k: v for k, v in opts.items() if k not in ("why_no_detector",)},
@@ -236,6 +278,8 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
             start("trainer", "base", "trainer", "--connect", *base_connect)
             start("detector", "robot", "detector")
         monitor = Monitor(cfg, robot_ep, cfg.bus.robot_id)
+        if use_link:
+            tap = LinkTap(cfg, robot_ep, base_ep, cfg.bus.robot_id)
         ui_url = f"http://127.0.0.1:{ports['ui']}"
         robot_id = cfg.bus.robot_id
 
@@ -302,6 +346,7 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
             from services.link.control import call
             try:
                 record["link"] = call(cfg.link.control, "GET", "/status")["counters"]
+                record["link_keys"] = tap.snapshot()
             except OSError as e:
                 notes.append(f"link status not read: {e}")
         try:
@@ -314,6 +359,8 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
     finally:
         stop_operator.set()
         procs.stop_all()
+        if tap is not None:
+            tap.close()
         if monitor is not None:
             monitor.poll()
             monitor.close()

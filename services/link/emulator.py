@@ -120,8 +120,9 @@ class Impairment:
         self.settings = settings or LinkSettings()
         self.rng = random.Random(seed)
         self._last_release: dict[str, float] = {}
+        # bytes_up / bytes_down: delivered robot -> base / base -> robot (streams "CID:up", "CID:down")
         self.counters = {"delivered": 0, "dropped_down": 0, "dropped_loss": 0, "stalled_loss": 0,
-                         "bytes_delivered": 0, "bytes_dropped": 0}
+                         "bytes_delivered": 0, "bytes_dropped": 0, "bytes_up": 0, "bytes_down": 0}
 
     def set(self, settings: LinkSettings) -> None:
         self.settings = settings
@@ -147,7 +148,7 @@ class Impairment:
             return self._drop("dropped_down", nbytes)
         if s.loss_pct and self.rng.random() * 100.0 < s.loss_pct:
             return self._drop("dropped_loss", nbytes)
-        return self._deliver(Verdict(False, self._in_order(direction, now + self._delay())), nbytes)
+        return self._deliver(Verdict(False, self._in_order(direction, now + self._delay())), nbytes, direction)
 
     def chunk(self, direction: str, nbytes: int, now: float) -> Verdict:
         """A piece of a TCP byte stream (relay): dropped only when down; loss becomes a stall."""
@@ -161,16 +162,19 @@ class Impairment:
         verdict = Verdict(False, self._in_order(direction, now + self._delay() + stall), stall > 0)
         if verdict.stalled:
             self.counters["stalled_loss"] += 1
-        return self._deliver(verdict, nbytes)
+        return self._deliver(verdict, nbytes, direction)
 
     def _drop(self, counter: str, nbytes: int) -> Verdict:
         self.counters[counter] += 1
         self.counters["bytes_dropped"] += nbytes
         return Verdict(True)
 
-    def _deliver(self, verdict: Verdict, nbytes: int) -> Verdict:
+    def _deliver(self, verdict: Verdict, nbytes: int, direction: str) -> Verdict:
         self.counters["delivered"] += 1
         self.counters["bytes_delivered"] += nbytes
+        side = direction.rsplit(":", 1)[-1]
+        if side in ("up", "down"):
+            self.counters[f"bytes_{side}"] += nbytes
         return verdict
 
 
