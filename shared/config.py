@@ -145,6 +145,7 @@ class DetectorSection:
     fuse_max_lag_frames: int
     head_query_timeout_s: float
     head_requery_s: float
+    head_put_grace_s: float
 
 
 @dataclass(frozen=True)
@@ -162,6 +163,7 @@ class TrainerSection:
     batch: int
     idle_after_iters: int
     head_period_s: float
+    head_period_max_s: float
     first_head_iters: int
     head_dtype: str
     status_period_s: float

@@ -4,6 +4,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import collections
+import copy
 
 import numpy as np
 import pytest
@@ -209,3 +210,35 @@ def test_k_shot_sets_have_k_instances():
             shots = k_shot_images(ims, "x", k, seed)
             assert sum(len(b) for _, b in shots) == k
             assert all(ims[i].labels[j] == "x" for i, b in shots for j in b)
+
+
+def test_a_head_with_bad_row_masks_is_refused_with_the_reason():
+    """The masks of a head that carries only some rows (carried, carried_box) are checked like its
+    tensors: bools, one per slot, as many rows as they mark, active slots the model lacks carried."""
+    from shared.detection.headsync import head_checksum
+
+    ref = CosineBoxPredictor(8, ["a"], novel_capacity=1)
+    taught = copy.deepcopy(ref)
+    taught.add_class("n", torch.randn(8))
+    msg = head_message(taught, 1, "m1", reference=ref)
+    assert predictor_from_head(msg, ref).slot_names == ["__background__", "a", "n"]
+
+    def with_tensors(**changes):
+        t = {**msg.tensors, **changes}
+        t = {k: v for k, v in t.items() if v is not None}
+        return HeadUpdate(**{**msg.__dict__, "tensors": t,
+                             "checksum": head_checksum(1, "m1", msg.slot_names, msg.scale, t)})
+
+    bools = lambda *v: {"dtype": "bool", "shape": [len(v)], "data": bytes(v)}  # noqa: E731
+    cases = {"carried: expected 3 bools": with_tensors(carried=bools(0, 1)),
+             "carried_box: expected 3 bools": with_tensors(carried_box={"dtype": "float16", "shape": [3],
+                                                                         "data": bytes(6)}),
+             "do not fit 3 slots": with_tensors(carried=bools(0, 1, 1)),
+             "optionally carried": with_tensors(extra=bools(1))}
+    for why, bad in cases.items():
+        with pytest.raises(HeadRejected, match=why):
+            predictor_from_head(bad, ref)
+    small = CosineBoxPredictor(8, ["a"], novel_capacity=0)   # a model with 2 slots: "n" would be beyond it
+    no_rows = with_tensors(carried=bools(0, 0, 0), cls_weight={"dtype": "float16", "shape": [0, 8], "data": b""})
+    with pytest.raises(HeadRejected, match="beyond this model's last layer"):
+        predictor_from_head(no_rows, small)

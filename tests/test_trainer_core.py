@@ -84,3 +84,58 @@ def test_a_new_class_keeps_the_base_mean_regression_unless_told_to_train_it(scen
     assert tfa_like.train(5.0) == 20 and not torch.equal(reg(tfa_like), before)
     with pytest.raises(ConfigError, match="trainer.regression"):
         TrainerCore(tiny(), None, scene, regression="free")
+
+
+def test_a_head_carries_only_the_slots_that_differ_from_the_checkpoint(scene):
+    """Heads cross a radio link: background and base rows (fixed by fine-tuning) and unused slots
+    stay home, the robot takes them from its own copy of the checkpoint, and gets the same layer."""
+    from shared.detection.headsync import BOX_ATOL, head_message
+
+    core = TrainerCore(tiny(), None, scene, idle_after_iters=30, head_dtype="float32")
+    core.on_annotation("k", ann(1, "ray"))
+    core.on_annotation("k", ann(2, "crab"))   # capacity 1 used up: the layer grew past the checkpoint's slots
+    assert core.train(5.0) == 30
+    head = decode(HeadUpdate, core.next_head())
+    carried = np.frombuffer(head.tensors["carried"]["data"], dtype=np.bool_)
+    assert [n for n, c in zip(head.slot_names, carried) if c] == ["ray", "crab"]
+    assert head.tensors["cls_weight"]["shape"] == [2, core.predictor.in_features]
+    # regression = "base-mean": the new classes' boxes are the checkpoint's class mean, which the robot computes
+    assert not np.frombuffer(head.tensors["carried_box"]["data"], dtype=np.bool_).any()
+    assert head.tensors["bbox_weight"]["shape"] == [0, core.predictor.reg_features]
+    whole = head_message(core.predictor, 1, core.model_id, "float32").encode()
+    assert len(core.next_head()) < len(whole) / 2
+    robot = tiny()
+    reference = last_layer(robot)
+    applied = apply_head(robot, head, model_id(robot), 0, reference)
+    assert torch.equal(applied.active, core.predictor.active) and applied.slot_names == core.predictor.slot_names
+
+    def same_active_rows(p, q):  # inactive slots never score and their boxes are never read
+        a, a4 = p.active, p.active.repeat_interleave(4)
+        return (torch.equal(p.cls_weight[a], q.cls_weight[a])
+                and torch.allclose(p.bbox_pred.weight[a4], q.bbox_pred.weight[a4], rtol=0, atol=BOX_ATOL)
+                and torch.allclose(p.bbox_pred.bias[a4], q.bbox_pred.bias[a4], rtol=0, atol=BOX_ATOL))
+
+    assert same_active_rows(applied, core.predictor)
+    x = torch.randn(5, core.predictor.in_features)
+    (logits, boxes), (want_logits, want_boxes) = applied(x), core.predictor.eval()(x)
+    a4 = applied.active.repeat_interleave(4)
+    assert torch.allclose(logits, want_logits) and torch.allclose(boxes[:, a4], want_boxes[:, a4], atol=1e-5)
+    # the next head is relative to the checkpoint, not to the head applied before it
+    core.on_annotation("k", ann(3, "eel"))
+    core.train(5.0)
+    nxt = decode(HeadUpdate, core.next_head())
+    assert same_active_rows(apply_head(robot, nxt, model_id(robot), head.version, reference), core.predictor)
+
+
+def test_a_trained_box_regression_travels_with_its_class(scene):
+    """regression = "train" (TFA): the new class's box rows leave the class mean, so they are carried."""
+    core = TrainerCore(tiny(), None, scene, idle_after_iters=20, head_dtype="float32", regression="train")
+    core.on_annotation("k", ann(1, "ray"))
+    assert core.train(5.0) == 20
+    head = decode(HeadUpdate, core.next_head())
+    box = np.frombuffer(head.tensors["carried_box"]["data"], dtype=np.bool_)
+    assert [n for n, c in zip(head.slot_names, box) if c] == ["ray"]
+    robot = tiny()
+    applied = apply_head(robot, head, model_id(robot), 0, last_layer(robot))
+    assert torch.equal(applied.bbox_pred.weight[applied.active.repeat_interleave(4)],
+                       core.predictor.bbox_pred.weight[core.predictor.active.repeat_interleave(4)])

@@ -12,6 +12,7 @@ re-sends stored annotations when our liveliness token appears; ids make that har
 """
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import time
@@ -48,6 +49,9 @@ class TrainerCore:
         self.model_id = model_id(model)
         self.base_classes = last_layer(model).class_names
         self.predictor = last_layer(model)
+        # the checkpoint's own last layer, which every robot holds too: heads carry only the slots
+        # that differ from it (shared.detection.headsync)
+        self.reference = copy.deepcopy(self.predictor)
         self.image_root = Path(image_root)
         self.centred = imprint == "centred"
         # background and base rows stay fixed (fixed = "base"): fine-tuning on a few K-shot base
@@ -171,7 +175,8 @@ class TrainerCore:
     def next_head(self) -> bytes:
         """The current last layer as the next head version (encoded HeadUpdate); persists the version."""
         self.version += 1
-        msg = head_message(self.predictor, self.version, self.model_id, self.head_dtype, self.ft.iteration)
+        msg = head_message(self.predictor, self.version, self.model_id, self.head_dtype, self.ft.iteration,
+                           reference=self.reference)
         payload = msg.encode()
         self.changed_since_publish = False
         if self.state_dir:
@@ -246,6 +251,10 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
             head_pub.put(latest["head"])
         log.info("model %s; listening on %s; head on %s", core.model_id, keys.annotation(), keys.head())
         meter, last_pub, last_status = RateMeter(), time.monotonic(), 0.0
+        # Heads cross the radio link, and fine-tuning changes them less and less once the pool
+        # stops changing: the period doubles after each periodic head, back to head_period_s
+        # when an annotation arrives (issue 17's byte budget; docs/detector.md).
+        period = t.head_period_s
 
         def publish(why: str) -> None:
             nonlocal last_pub
@@ -256,7 +265,10 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
 
         while not stop.is_set():
             for key, payload in annotations.drain():
-                if core.on_annotation(key, payload):  # a new class: its first head goes out soon
+                imprinted = core.on_annotation(key, payload)
+                if imprinted is not None:
+                    period = t.head_period_s
+                if imprinted:  # a new class: its first head goes out soon
                     first_head_at = first_head_due()
                     if first_head_at is None:
                         publish("imprint")
@@ -271,8 +283,9 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
                 steps = warmup - (first_head_at - core.ft.iteration)
                 first_head_at = None
                 publish(f"new class, {steps} iterations after its imprint; loss {core.ft.last_loss:.3f}")
-            elif core.changed_since_publish and first_head_at is None and now - last_pub >= t.head_period_s:
-                publish(f"iteration {core.ft.iteration}, loss {core.ft.last_loss:.3f}")
+            elif core.changed_since_publish and first_head_at is None and now - last_pub >= period:
+                publish(f"iteration {core.ft.iteration}, loss {core.ft.last_loss:.3f}; next in {min(2 * period, t.head_period_max_s):.0f} s")
+                period = min(2 * period, max(t.head_period_s, t.head_period_max_s))
             if now - last_status >= t.status_period_s:
                 status_pub.put(core.status(meter.rate()).encode())
                 last_status = now

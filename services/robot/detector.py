@@ -4,12 +4,14 @@ Base checkpoint + the latest head, one thread, latest frame only (never a backlo
 ``{p}/model/head`` is applied between frames, whole, and only if its model id is ours and its
 version is newer; otherwise the reason is logged. The head key is queried at start, on every
 reappearance of the trainer's token, as soon as ``{p}/base/trainer/status`` announces a newer
-head_version than the applied one, and every ``detector.head_requery_s`` while it stays behind:
+head_version than the applied one (``detector.head_put_grace_s`` later: the put is usually on
+its way), and every ``detector.head_requery_s`` while it stays behind:
 after an outage the trainer's token does not always reappear on the robot side, and a put sent
 into a dead link is lost. Detections go to ``{p}/{robot}/detections``.
 """
 from __future__ import annotations
 
+import copy
 import logging
 import time
 
@@ -33,6 +35,7 @@ class OnboardDetector:
         self.proposals = set_test_proposals(self.model, proposals)
         self.robot = robot
         self.model_id = model_id(model)
+        self.reference = copy.deepcopy(last_layer(model))  # the checkpoint's layer: heads carry what differs
         # frozen features: their BatchNorms fold into the convs, about 6 % off every frame; the
         # model id stays, so the trainer's heads still apply (shared.detection.model.fold_batchnorm)
         fold_batchnorm(self.model)
@@ -41,6 +44,7 @@ class OnboardDetector:
         self.head_version = 0
         self.head_applied_at = 0.0  # Unix time the current head was applied (0: none yet)
         self.frames = self.heads_applied = self.heads_rejected = 0
+        self.head_bytes = 0         # payload bytes of every head taken (puts and query replies)
         self.bad = Rejections(log)
         self.last_reject = ""
 
@@ -50,6 +54,7 @@ class OnboardDetector:
         return [c for c in last_layer(self.model).class_names if c not in self.base_classes]
 
     def on_head(self, key: str, payload: bytes) -> bool:
+        self.head_bytes += len(payload)
         try:
             msg = decode(HeadUpdate, payload)
         except ProtocolError as e:  # not a head at all: bad input, counted in bad_messages
@@ -57,7 +62,7 @@ class OnboardDetector:
             self.bad.reject("head", key, e)
             return False
         try:
-            apply_head(self.model, msg, self.model_id, self.head_version)
+            apply_head(self.model, msg, self.model_id, self.head_version, self.reference)
         except HeadRejected as e:  # a head, but not for us (another model, stale, bad checksum)
             self.heads_rejected += 1
             if str(e) != self.last_reject:  # the same stale head arrives on every query: log once
@@ -90,7 +95,7 @@ class OnboardDetector:
     def counters(self) -> dict:
         return {"frames_detected": self.frames, "head_version": self.head_version,
                 "head_applied_at": self.head_applied_at, "heads_applied": self.heads_applied,
-                "heads_rejected": self.heads_rejected, "proposals": self.proposals, "bad_messages": self.bad.total, "model_id": self.model_id,
+                "heads_rejected": self.heads_rejected, "head_bytes": self.head_bytes, "proposals": self.proposals, "bad_messages": self.bad.total, "model_id": self.model_id,
                 **{f"bad_{k}": v for k, v in self.bad.counts.items()}}
 
 
@@ -98,18 +103,21 @@ class HeadFollower:
     """When to query the trainer's head, from its announced status (pure: clock passed in).
 
     ``on_status`` records the trainer's latest head_version (ignored for another model: its heads
-    would be refused); ``due`` says whether to ask now: at once for a version not asked for yet,
-    then every ``requery_s`` while the applied version is still behind.
+    would be refused); ``due`` says whether to ask now: ``grace_s`` after a version was first
+    announced (the trainer puts each head as it announces it, so the put is usually on its way:
+    a query then would bring the same head across the link a second time), then every
+    ``requery_s`` while the applied version is still behind.
     """
 
-    def __init__(self, core: OnboardDetector, requery_s: float):
-        self.core, self.requery_s = core, requery_s
+    def __init__(self, core: OnboardDetector, requery_s: float, grace_s: float = 0.0):
+        self.core, self.requery_s, self.grace_s = core, requery_s, grace_s
         self.announced = 0          # newest head_version the trainer's status announced
+        self.announced_at = float("-inf")  # when it was first announced
         self.asked_for = 0          # the announced version the last query was sent for
         self.last_query = float("-inf")
         self.queries = 0
 
-    def on_status(self, key: str, payload: bytes) -> None:
+    def on_status(self, key: str, payload: bytes, now: float) -> None:
         try:
             st = decode(TrainerStatus, payload)
         except ProtocolError as e:
@@ -117,7 +125,8 @@ class HeadFollower:
             return
         if st.model_id and st.model_id != self.core.model_id:
             return
-        self.announced = max(self.announced, st.head_version)
+        if st.head_version > self.announced:
+            self.announced, self.announced_at = st.head_version, now
 
     @property
     def behind(self) -> bool:
@@ -126,7 +135,9 @@ class HeadFollower:
     def due(self, now: float) -> bool:
         if not self.behind:
             return False
-        return self.announced > self.asked_for or now - self.last_query >= self.requery_s
+        if self.announced > self.asked_for:
+            return now - self.announced_at >= self.grace_s
+        return now - self.last_query >= self.requery_s
 
     def asked(self, now: float) -> None:
         self.asked_for, self.last_query = max(self.asked_for, self.announced), now
@@ -144,13 +155,16 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
     robot, keys = cfg.bus.robot_id, Keys(cfg.bus.prefix)
     core = core or core_from_config(cfg)
     frames, heads, trainer_up, trainer_status = LatestSlot(), Mailbox(100), Mailbox(100), LatestSlot()
-    follower = HeadFollower(core, cfg.detector.head_requery_s)
+    follower = HeadFollower(core, cfg.detector.head_requery_s, cfg.detector.head_put_grace_s)
 
     query_errors = [0]  # error replies to head queries (counted; a later query or put brings the head)
+    reply_bytes = [0]   # payload bytes of the heads that came as query replies (the link's budget)
 
     def on_reply(reply: zenoh.Reply) -> None:  # copy and return
         if reply.ok is not None:
-            heads.offer(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+            payload = reply.ok.payload.to_bytes()
+            reply_bytes[0] += len(payload)
+            heads.offer(str(reply.ok.key_expr), payload)
         else:
             query_errors[0] += 1
 
@@ -171,10 +185,12 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
         meter = RateMeter()
         log.info("model %s; frames of %s; head from %s", core.model_id, keys.frame(robot), keys.head())
         while not stop.is_set():
+            now = time.monotonic()
             st = trainer_status.take()
             if st is not None:
-                follower.on_status(*st)
-            now = time.monotonic()
+                follower.on_status(*st, now)
+            for key, payload in heads.drain():  # between frames: a frame never sees half a head
+                core.on_head(key, payload)      # (before `due`: a put that has arrived needs no query)
             reappeared, due = bool(trainer_up.drain()), follower.due(now)
             if reappeared or due:  # the trainer (re)appeared or announces a newer head: pull its latest
                 if reappeared:
@@ -184,8 +200,6 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
                              core.head_version)
                 session.get(keys.head(), on_reply, timeout=timeout)  # returns at once; replies go to `heads`
                 follower.asked(now)
-            for key, payload in heads.drain():  # between frames: a frame never sees half a head
-                core.on_head(key, payload)
             item = frames.take(timeout=0.05)
             if item is not None:
                 det = core.on_frame(*item)
@@ -194,7 +208,8 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
                     meter.tick()
             status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced,
                                                 "head_announced": follower.announced, "head_queries": follower.queries,
-                                                "head_query_errors": query_errors[0]})
+                                                "head_query_errors": query_errors[0],
+                                                "head_reply_bytes": reply_bytes[0]})
         token.undeclare()
         for s in subs:
             s.undeclare()
