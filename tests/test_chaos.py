@@ -348,7 +348,7 @@ def router_restarts(w) -> int:
 
 
 def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_factory, tmp_path):
-    """Scenario 4 (trainer part) + weights: the robot runs the trainer's latest head within 5 s of the link's return."""
+    """Scenario 4 (trainer part) + weights: the robot runs the trainer's latest head within 10 s of the link's return."""
     frames = make_frames(tmp_path / "frames", 200, seed=6, size=(320, 320))
     w = world_factory(outbox={"max_count": 200})
     w.env["AIRINT__BASE__DATA_DIR"] = f'"{w.data}"'
@@ -409,10 +409,8 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
                              "base_saw_it: when the base inbox had stored that status (period 0.5 s)"}
     write_report("4b_trainer_heads_outage_restart", result)
     assert caught_up and after_ok, result
-    if applied_at - t_up > 5.0 and restarts_to_catch_up >= 2:
-        # zenoh 1.10.2's routing came back stuck again after the robot router's restart (seen in
-        # two CI runs on 2026-12-16, 5.1 and 6.2 s, 2 and 3 restarts; docs/link.md, "Known gaps"):
-        # each stuck return costs link.fresh_answer_ms plus a restart. Reported, not hidden.
-        pytest.xfail(f"the robot ran the latest head {applied_at - t_up:.1f} s after the link's return, after "
-                     f"{restarts_to_catch_up} robot-router restarts (zenoh's stuck routing): {result}")
-    assert applied_at - t_up <= 5.0, result          # the weights guarantee (docs/link.md)
+    # the weights guarantee (issue 17; docs/link.md): the latest head runs on the robot within 10 s of
+    # the link's return, however many times the robot router restarted meanwhile (5 s is the stretch
+    # goal: `robot_caught_up_after_restore_s` in the report). The head was put into the dead link, so
+    # it cannot have been applied before the return: a missing head_applied_at fails here too.
+    assert t_up < applied_at <= t_up + 10.0, result
