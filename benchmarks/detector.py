@@ -8,7 +8,9 @@
 * ``full_forward_it_per_s``: the same step through full forward passes (what the cache saves);
 * ``annotation_to_detection_s``: an annotation put on Zenoh -> the robot's first detection of the
   new class on a held-out photo (router, trainer and detector in this process, loopback);
-* ``head_payload_bytes`` (the trainer's head after the run) and ``head_payload_bytes_20_classes``.
+* ``head_payload_bytes`` (the trainer's head after the run, as sent: the slots that differ from the
+  checkpoint) and ``head_payload_bytes_20_classes`` (20 taught classes, as sent; ``_whole``: a
+  whole 20-class layer, as heads were sent before 2026-12-18).
 """
 from __future__ import annotations
 
@@ -162,7 +164,9 @@ def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int |
             time.sleep(0.2)  # a 5 fps camera
         from shared.detection.headsync import head_message
         from shared.detection.model import last_layer
-        head_bytes = len(head_message(last_layer(trainer.model), max(1, trainer.version), trainer.model_id).encode())
+        # as the trainer sends it: the slots that differ from the checkpoint's last layer
+        head_bytes = len(head_message(last_layer(trainer.model), max(1, trainer.version), trainer.model_id,
+                                      reference=trainer.reference).encode())
     finally:
         for s in stops:
             s.set()
@@ -218,7 +222,12 @@ def bench_detector(quick: bool = False) -> dict:
         out["bare_imprint"] = _delays(latency, any_box, t_head)
         own = last_layer(model)  # the model's own widths (a semantic model's last layer is wider)
         p20 = CosineBoxPredictor(own.in_features, [f"c{i}" for i in range(20)], novel_capacity=0, split=own.split)
-        out["head_payload_bytes_20_classes"] = len(head_message(p20, 1, "0123456789abcdef").encode())
+        out["head_payload_bytes_20_classes_whole"] = len(head_message(p20, 1, "0123456789abcdef").encode())
+        # what the trainer sends with 20 taught classes: their rows only (the base rows stay home)
+        taught = copy.deepcopy(own)
+        for i in range(20):
+            taught.add_class(f"n{i}", torch.randn(own.in_features))
+        out["head_payload_bytes_20_classes"] = len(head_message(taught, 1, "0123456789abcdef", reference=own).encode())
         return out
     finally:
         torch.set_num_threads(threads)

@@ -9,7 +9,6 @@ import datetime
 import json
 import os
 import platform
-import statistics
 import time
 from pathlib import Path
 
@@ -107,8 +106,20 @@ def write_markdown(results: dict, path: Path) -> None:
                      f"boxes about half the frames without the class, docs/detector.md) | "
                      f"{_seconds(b['annotation_to_detection_s'])} ({_seconds(b['annotation_to_any_box_s'])}; "
                      f"{b['annotation_to_robot_head_s']:.2f}) | |"] if (b := d.get("bare_imprint")) else []),
-                  f"| head payload bytes (now / 20 classes) | {d['head_payload_bytes']} / "
-                  f"{d['head_payload_bytes_20_classes']} | <= 1 MB |"]
+                  f"| head payload bytes as sent (now / 20 taught classes; a whole 20-class layer) | "
+                  f"{d['head_payload_bytes']} / {d['head_payload_bytes_20_classes']}"
+                  + (f"; {w}" if (w := d.get("head_payload_bytes_20_classes_whole")) else "") + " | <= 1 MB |"]
+    li = results.get("link")
+    if li and "skipped" in li:
+        lines.append(f"| link bytes by key | skipped: {li['skipped']} | |")
+    elif li:
+        ratio = li["link_to_scene_bytes"]
+        lines.append(f"| link bytes / the scenes' JPEG bytes, short mission ({li['mission']}; {li['scenes']} scenes) | "
+                     + (f"{ratio:.2f}" if ratio is not None else "–") + f" | <= {li['budget']} |")
+        for row in li["by_key"]:
+            what = f"`{row['key']}`" if row["key"] else row["name"]
+            n = f", {row['messages']} messages" if row["messages"] is not None else ""
+            lines.append(f"| link bytes {row['direction']}: {what} | {row['bytes'] / 1e3:.1f} kB{n} | |")
     pr = results.get("protocol")
     if pr:  # benchmarks/protocol.py: our declaration first, then the libraries it was chosen against
         (_, ours), *others = pr["candidates"].items()
@@ -159,6 +170,36 @@ def bench_mission(cfg, max_frames: int = 0) -> dict:
     return out
 
 
+def bench_link(cfg, quick: bool = False) -> dict:
+    """What crosses the radio link, by key expression, on a short real mission (clean link): the
+    services as processes, the link relay between the routers, the simulated operator, as
+    ``airint eval mission --quick`` runs them (``eval/mission/runner.py``), without the AP part.
+    Returns the link's bytes per key, the scenes' JPEG bytes and their ratio (budget ≤ 1.3)."""
+    import tempfile
+
+    from eval.mission.report import LINK_BUDGET, analyse_run
+    from eval.mission.runner import QUICK, run_once
+    from shared.paths import aquarium_dir, base_checkpoint
+
+    ckpt = base_checkpoint(cfg.detector.checkpoint)
+    if not aquarium_dir().exists():
+        return {"skipped": f"needs the aquarium data set at {aquarium_dir()}"}
+    if not ckpt.exists():
+        return {"skipped": f"needs the base detector checkpoint {ckpt}"}
+    opts = {**QUICK, "max_images": 10 if quick else QUICK["max_images"], "dataset": str(aquarium_dir()),
+            "link": "clean", "k": 1, "seed": 0, "ratio": cfg.trainer.ratio, "target_ratio": None, "detector": True,
+            "why_no_detector": "", "checkpoint": str(ckpt), "quick": True, "startup_timeout": 120.0,
+            "drain_timeout": 120.0}
+    with tempfile.TemporaryDirectory(prefix="bench-link-") as tmp:
+        record = run_once("bench-link", Path(tmp) / "run", opts, cfg)
+    b = analyse_run(record)["bandwidth"]
+    return {"mission": f"{opts['max_images']} aquarium images x {opts['passes']} passes at {opts['fps']:g} fps, "
+                       "clean link, k = 1, seed 0", "mission_s": round(record.get("mission_s", 0.0), 1),
+            "scenes": b["scenes_stored"], "scene_bytes": b["scene_bytes"], "link_bytes": b.get("link_bytes"),
+            "link_to_scene_bytes": b.get("link_to_scene_bytes"), "budget": LINK_BUDGET,
+            "by_key": b.get("link_by_key", []), "notes": record.get("notes", [])}
+
+
 def _us_pair(row: dict, op: str) -> str:
     return f"{row[f'scene_{op}_us']:.1f} / {row[f'frame_{op}_us']:.1f}"
 
@@ -189,6 +230,8 @@ def main(cfg, out: str, quick: bool = False) -> int:
     print("bench: detector ...", flush=True)
     from benchmarks.detector import bench_detector
     results["detector"] = bench_detector(quick=quick)
+    print("bench: the link's bytes by key on a short mission ...", flush=True)
+    results["link"] = bench_link(cfg, quick=quick)
     print("bench: protocol encode/decode ...", flush=True)
     from benchmarks.protocol import bench_protocol
     results["protocol"] = bench_protocol(budget_s=1.0 if quick else 2.5)

@@ -65,3 +65,26 @@ def test_protocol_figures_keep_the_wire_bytes_and_name_the_bad_field(tmp_path):
     write_markdown(results, tmp_path / "README.md")
     rows = [r for r in (tmp_path / "README.md").read_text().splitlines() if r.startswith("| wire ")]
     assert len(rows) == 2 and all("shared/wire/protocol.py (" in r and "pydantic" in r for r in rows)
+
+
+def test_the_link_rows_give_the_budget_and_every_key(tmp_path):
+    link = {"mission": "10 aquarium images x 2 passes at 6 fps, clean link, k = 1, seed 0", "scenes": 20,
+            "scene_bytes": 400_000, "link_bytes": 480_000, "link_to_scene_bytes": 1.2, "budget": 1.3,
+            "by_key": [{"name": "scene", "direction": "up", "key": "airint/robot1/scene/**", "messages": 20,
+                        "bytes": 404_000},
+                       {"name": "framing, declarations, keep-alive, ping", "direction": "down", "key": "",
+                        "messages": None, "bytes": 76_000}]}
+    results = {"machine": {"processor": "x", "cpus": 2, "torch": "t", "torch_threads": 1, "date": "d"},
+               "filter": {"input_size": 320, "memory_size": 100, "frames_per_s": 20.0, "target_frames_per_s": 20,
+                          "backbone_ms_median": 36.0, "memory_ms_median": 7.0, "memory_to_backbone": 0.19,
+                          "feature_shape": [320, 10, 10]},
+               "memory": {}, "mission": {}, "detector": {"skipped": "no checkpoint"}, "link": link}
+    write_markdown(results, tmp_path / "README.md")
+    rows = [r for r in (tmp_path / "README.md").read_text().splitlines() if r.startswith("| link bytes")]
+    assert rows == ["| link bytes / the scenes' JPEG bytes, short mission (10 aquarium images x 2 passes at 6 fps, "
+                    "clean link, k = 1, seed 0; 20 scenes) | 1.20 | <= 1.3 |",
+                    "| link bytes up: `airint/robot1/scene/**` | 404.0 kB, 20 messages | |",
+                    "| link bytes down: framing, declarations, keep-alive, ping | 76.0 kB | |"]
+    results["link"] = {"skipped": "needs the aquarium data set"}
+    write_markdown(results, tmp_path / "README.md")
+    assert "| link bytes by key | skipped: needs the aquarium data set | |" in (tmp_path / "README.md").read_text()
