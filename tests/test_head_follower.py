@@ -1,6 +1,6 @@
 """When the robot's detector queries the trainer's head (services/robot/detector.py, HeadFollower).
 
-The trainer's status announces its head_version every second; a robot behind it asks for each
+The trainer's status announces its head_version every 2 s; a robot behind it asks for each
 newly announced version ``head_put_grace_s`` after it first saw it (the put is on its way: asking
 at once brought every head across the link twice) and again every ``head_requery_s`` until it has
 caught up, so a head put into a dead link (or a trainer token that never reappears) does not leave

@@ -223,7 +223,7 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
     seed = opts["seed"]
     sections = {
         "zenoh": {"connect": [robot_ep], "router_listen": [robot_ep]},
-        "runtime": {"state_dir": str(state), "torch_threads": 1, "status_period_s": 1.0},
+        "runtime": {"state_dir": str(state), "torch_threads": 1},
         "camera": {"fps": opts["fps"], "loop": True},
         "replay": {"dataset": opts["dataset"], "seed": seed, "max_images": opts["max_images"]},
         "memory": {"seed": seed},
