@@ -1,14 +1,20 @@
-"""The chaos tests' world: two network namespaces joined only by the TUN forwarder, real processes.
+"""The chaos tests' worlds: real processes, the robot and base sides joined only by an impaired link.
 
-::
+:class:`World` (root): two network namespaces joined only by the TUN forwarder, which drops and
+delays real IP packets::
 
   netns robot (10.77.0.1)                               netns base (10.77.0.2)
   camera, filter ─▶ robot router 127.0.0.1:7447 ══ TUN forwarder ══ base router 10.77.0.2:7450
                      (one TCP connection per priority band)          127.0.0.1:7449 ◀─ inbox, UI
 
-Every process runs under ``ip netns exec``; the test reads the evidence from files: the robot's
-outbox database (persistent counters, what waits) and the base store (what arrived, how often).
-:meth:`World.close` stops every process and deletes both namespaces, whatever happened.
+:class:`RelayWorld` (no root needed): the same processes on loopback, the routers joined by the
+TCP relay (``services/link/relay.py``). It cannot drop packets (loss becomes a retransmission
+stall, as TCP makes of it) but blacks out, resets, delays and limits the rate the same way, so
+the recovery guarantees are checked without root too.
+
+The test reads the evidence from files: the robot's outbox database (persistent counters, what
+waits) and the base store (what arrived, how often). ``close`` stops every process and removes
+what the world set up (namespaces, forwarder, relay), whatever happened.
 """
 from __future__ import annotations
 
@@ -27,6 +33,7 @@ import numpy as np
 from services.link.emulator import LinkSettings
 from services.link.control import LinkControl, serve_control
 from services.link.tun import BASE_IP, NetnsPair, TunForwarder
+from tests.chaos_helpers import RelayThread
 from tests.procs import REPO, Service, free_port, merge_report
 
 ROBOT = "chaosbot"
@@ -67,8 +74,30 @@ class NsProcess(Service):
 
 
 class World:
+    kind = "tun"
+    robot_router, base_router, ui_port = ROBOT_ROUTER, BASE_ROUTER, UI_PORT   # inside the namespaces
+
     def __init__(self, tmp: Path, settings: LinkSettings | None = None, seed: int = 0,
                  bands: tuple[str, ...] | None = None, outbox: dict | None = None):
+        self._common(tmp, bands, outbox)
+        self.pair = NetnsPair()
+        self.control = self.fwd = self.server = None
+        try:
+            # The robot router's reconnect SYNs at most ~1 s apart after any outage (docs/link.md):
+            # an attempt gives up after ((2 << 3) - 1) x 1 s = 15 s, all its SYNs 1 s apart (linear
+            # timeouts, kernel >= 6.7), then zenoh retries anew 0.5 s later.
+            for setting in ("net.ipv4.tcp_syn_retries=3", "net.ipv4.tcp_syn_linear_timeouts=16"):
+                subprocess.run(self.pair.exec_prefix("robot") + ["sysctl", "-qw", setting], check=False, timeout=10)
+            self.control = LinkControl(settings, seed)
+            self.fwd = TunForwarder(self.control, self.pair.robot, self.pair.base)
+            self.control_addr = f"127.0.0.1:{free_port()}"
+            self.server = serve_control(self.control, "127.0.0.1", int(self.control_addr.split(":")[1]))
+            self._routers(LINK, LINK)
+        except BaseException:
+            self.close()
+            raise
+
+    def _common(self, tmp: Path, bands, outbox) -> None:
         self.tmp = tmp
         self.logs = tmp / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -82,76 +111,71 @@ class World:
         self.env = {**FAST, "AIRINT__LINK__PRIORITY_BANDS": json.dumps(list(bands))}
         for k, v in (outbox or {}).items():
             self.env[f"AIRINT__OUTBOX__{k.upper()}"] = str(v)
-        self.pair = NetnsPair()
-        self.control = self.fwd = self.server = None
-        try:
-            # The robot router's reconnect SYNs at most ~1 s apart after any outage (docs/link.md):
-            # an attempt gives up after ((2 << 3) - 1) x 1 s = 15 s, all its SYNs 1 s apart (linear
-            # timeouts, kernel >= 6.7), then zenoh retries anew 0.5 s later.
-            for setting in ("net.ipv4.tcp_syn_retries=3", "net.ipv4.tcp_syn_linear_timeouts=16"):
-                subprocess.run(self.pair.exec_prefix("robot") + ["sysctl", "-qw", setting], check=False, timeout=10)
-            self.control = LinkControl(settings, seed)
-            self.fwd = TunForwarder(self.control, self.pair.robot, self.pair.base)
-            self.control_addr = f"127.0.0.1:{free_port()}"
-            self.server = serve_control(self.control, "127.0.0.1", int(self.control_addr.split(":")[1]))
-            self.start("base-router", "base", "cli",
-                       ["link", "router", "--side", "base", "--listen", BASE_ROUTER, "--link", LINK])
-            self.start("robot-router", "robot", "cli",
-                       ["link", "router", "--side", "robot", "--listen", ROBOT_ROUTER, "--link", LINK])
-            assert self.procs["robot-router"].wait_for_output("link up", 30), self.procs["robot-router"].output
-        except BaseException:
-            self.close()
-            raise
+
+    def _routers(self, base_link: str, robot_link: str) -> None:
+        """The base router (listening for the link on ``base_link``) and the robot router (its link
+        to ``robot_link``); returns once the robot router has seen the base."""
+        self.start("base-router", "base", "cli",
+                   ["link", "router", "--side", "base", "--listen", self.base_router, "--link", base_link])
+        self.start("robot-router", "robot", "cli",
+                   ["link", "router", "--side", "robot", "--listen", self.robot_router, "--link", robot_link])
+        assert self.procs["robot-router"].wait_for_output("link up", 30), self.procs["robot-router"].output
 
     # -- processes
-    def start(self, name: str, side: str, module: str, args: list[str], env: dict | None = None) -> NsProcess:
+    def _process(self, name: str, side: str, module: str, args: list[str], env: dict) -> Service:
+        ns = self.pair.robot if side == "robot" else self.pair.base
+        return NsProcess(name, ns, module, args, env, self.logs)
+
+    def start(self, name: str, side: str, module: str, args: list[str], env: dict | None = None) -> Service:
         old = self.procs.get(name)
         if old is not None and old.alive():
             raise RuntimeError(f"{name} is running")
-        ns = self.pair.robot if side == "robot" else self.pair.base
-        p = NsProcess(name, ns, module, args, {**self.env, **(env or {})}, self.logs)
+        p = self._process(name, side, module, args, {**self.env, **(env or {})})
         self.procs[name] = p
         return p
 
     def start_filter(self, **env) -> NsProcess:
         p = self.start("filter", "robot", "cli",
-                       ["robot", "filter", "--robot-id", ROBOT, "--connect", ROBOT_ROUTER, "--state-dir", str(self.state),
+                       ["robot", "filter", "--robot-id", ROBOT, "--connect", self.robot_router, "--state-dir", str(self.state),
                         "--threshold-mode", "fixed", "--threshold", "0.0"], env)
         assert p.wait_for_output("scoring frames", 120), p.output
         return p
 
     def start_camera(self, frames: Path, fps: float, loop: bool = False) -> NsProcess:
         return self.start("camera", "robot", "cli",
-                          ["robot", "camera", "--robot-id", ROBOT, "--connect", ROBOT_ROUTER, "--source", str(frames),
+                          ["robot", "camera", "--robot-id", ROBOT, "--connect", self.robot_router, "--source", str(frames),
                            "--fps", str(fps), "--loop" if loop else "--no-loop"])
 
     def start_inbox(self) -> NsProcess:
         p = self.start("inbox", "base", "cli",
-                       ["base", "inbox", "--connect", BASE_ROUTER, "--data-dir", str(self.data)])
+                       ["base", "inbox", "--connect", self.base_router, "--data-dir", str(self.data)])
         assert p.wait_for_output("storing scenes", 60), p.output
         return p
 
     def start_ui(self) -> NsProcess:
         p = self.start("ui", "base", "cli",
-                       ["ui", "--connect", BASE_ROUTER, "--data-dir", str(self.data), "--port", str(UI_PORT)])
+                       ["ui", "--connect", self.base_router, "--data-dir", str(self.data), "--port", str(self.ui_port)])
         assert wait_for(lambda: self.ui_get("/api/status") is not None, 60), p.output
         return p
 
     # -- the UI inside the base namespace (HTTP from a thread that entered it)
+    def _http(self, method: str, path: str, body: dict | None, timeout: float):
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(f"http://127.0.0.1:{self.ui_port}{path}", data=data, method=method,
+                                     headers={"Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=timeout) as r:
+                return json.loads(r.read())
+        except (OSError, ValueError):
+            return None
+
     def ui_call(self, method: str, path: str, body: dict | None = None, timeout: float = 10.0):
         result: list = [None]
 
         def run():
             from services.link.tun import _setns
             _setns(f"/run/netns/{self.pair.base}")
-            data = None if body is None else json.dumps(body).encode()
-            req = urllib.request.Request(f"http://127.0.0.1:{UI_PORT}{path}", data=data, method=method,
-                                         headers={"Content-Type": "application/json"})
-            try:
-                with urllib.request.urlopen(req, timeout=timeout) as r:
-                    result[0] = json.loads(r.read())
-            except (OSError, ValueError):
-                result[0] = None
+            result[0] = self._http(method, path, body, timeout)
 
         t = threading.Thread(target=run, daemon=True)   # setns changes only this thread's namespace
         t.start()
@@ -221,6 +245,43 @@ class World:
         if self.fwd is not None:
             self.fwd.close()
         self.pair.close()
+
+
+class RelayWorld(World):
+    """:class:`World`'s processes on loopback, the routers joined by the TCP relay (no root)."""
+
+    kind = "relay"
+
+    def __init__(self, tmp: Path, settings: LinkSettings | None = None, seed: int = 0,
+                 bands: tuple[str, ...] | None = None, outbox: dict | None = None):
+        self._common(tmp, bands, outbox)
+        self.robot_router = f"tcp/127.0.0.1:{free_port()}"
+        self.base_router = f"tcp/127.0.0.1:{free_port()}"
+        self.ui_port = free_port()
+        base_link = f"127.0.0.1:{free_port()}"
+        self.relay = self.server = None
+        try:
+            self.relay = RelayThread(("127.0.0.1", int(base_link.rsplit(":", 1)[1])), settings, seed)
+            self.control, self.control_addr = self.relay.control, self.relay.control_addr
+            self._routers(base_link, self.relay.endpoint)
+        except BaseException:
+            self.close()
+            raise
+
+    def _process(self, name: str, side: str, module: str, args: list[str], env: dict) -> Service:
+        return Service(name, args, env, module=module, log_path=self.logs / f"{name}.log")
+
+    def ui_call(self, method: str, path: str, body: dict | None = None, timeout: float = 10.0):
+        return self._http(method, path, body, timeout)
+
+    def close(self) -> None:
+        for p in reversed(list(self.procs.values())):
+            try:
+                p.stop(timeout=10)
+            except Exception:
+                pass
+        if self.relay is not None:
+            self.relay.close()
 
 
 def wait_for(predicate, timeout: float, period: float = 0.2) -> bool:

@@ -1,5 +1,8 @@
-"""Chaos suite: real routers, filter, camera, inbox and UI in two network namespaces joined only by a
-TUN forwarder that drops and delays real IP packets (tests/chaos_env.py). Needs root.
+"""Chaos suite: real routers, filter, camera, inbox and UI, the robot and base sides joined only by an
+impaired link (tests/chaos_env.py), each scenario in two worlds: ``tun``, two network namespaces
+joined by a TUN forwarder that drops and delays real IP packets (needs root), and ``relay``, the
+same processes on loopback joined by the TCP relay (no root: it blacks out, resets, delays and
+limits the rate; loss becomes retransmission stalls), so a non-root run still proves recovery.
 
 Each scenario asserts the link promises with exact counts from the robot's outbox database and the
 base store, and writes its figures to test-artifacts/chaos-report.json.
@@ -14,23 +17,27 @@ import pytest
 
 from services.link.emulator import LinkSettings, parse_schedule
 from services.robot.outbox import Outbox
-from tests.chaos_env import BASE_ROUTER, ROBOT, ROBOT_ROUTER, World, latency_samples, make_frames, wait_for, write_report
+from tests.chaos_env import ROBOT, RelayWorld, World, latency_samples, make_frames, wait_for, write_report
 from tests.chaos_helpers import percentiles
 
-pytestmark = [
-    pytest.mark.chaos, pytest.mark.slow,
-    pytest.mark.skipif(os.geteuid() != 0, reason="chaos tests need root: network namespaces and TUN devices"),
-    pytest.mark.skipif(not os.path.exists("/dev/net/tun") or shutil.which("ip") is None,
-                       reason="chaos tests need /dev/net/tun and iproute2"),
-]
+pytestmark = [pytest.mark.chaos, pytest.mark.slow]
+NEEDS_ROOT = [pytest.mark.skipif(os.geteuid() != 0, reason="the tun world needs root: network namespaces, TUN devices"),
+              pytest.mark.skipif(not os.path.exists("/dev/net/tun") or shutil.which("ip") is None,
+                                 reason="the tun world needs /dev/net/tun and iproute2")]
 
 
-@pytest.fixture
-def world_factory(tmp_path):
+def report(w: World, scenario: str, result: dict) -> None:
+    """The scenario's figures in test-artifacts/chaos-report.json, one entry per world."""
+    write_report(f"{scenario} ({w.kind})", {"world": w.kind, **result})
+
+
+@pytest.fixture(params=[pytest.param("tun", marks=NEEDS_ROOT), "relay"])
+def world_factory(request, tmp_path):
     worlds: list[World] = []
+    kind = World if request.param == "tun" else RelayWorld
 
     def make(**kw) -> World:
-        w = World(tmp_path / f"w{len(worlds)}", **kw)
+        w = kind(tmp_path / f"w{len(worlds)}", **kw)
         worlds.append(w)
         return w
 
@@ -106,7 +113,7 @@ def test_blackout_during_a_burst(world_factory, tmp_path):
               "router_logs": [l.strip() for n in ("robot-router", "base-router") for l in w.procs[n].lines
                               if "link" in l][-12:],
               "elapsed_s": round(time.time() - t_start, 1)}
-    write_report("2_blackout_10s_burst", result)
+    report(w, "2_blackout_10s_burst", result)
     assert ok, result
     assert_delivery(f)
     assert f["evicted"] > 0, f                                         # it did overflow
@@ -152,7 +159,7 @@ def test_filter_killed_with_scenes_in_its_outbox(world_factory, tmp_path):
     f = delivery_facts(w)
     result = {**f, "waiting_at_kill": before["waiting"], "selected_at_kill": before["selected"],
               "delivered_at_kill": before["delivered"], "drained_after_restore_s": round(time.time() - t_up, 1)}
-    write_report("5_filter_killed_with_outbox", result)
+    report(w, "5_filter_killed_with_outbox", result)
     assert ok, result
     assert before["waiting"] > 0 and f["selected"] == before["selected"], result   # counters survived the kill
     assert_delivery(f)
@@ -190,7 +197,7 @@ def test_flapping_link_with_verdicts(world_factory, tmp_path):
     result["selected_during_flapping"] = selected_flapping
     result["ui_redeliveries_logged"] = w.procs["ui"].output.count("appeared: sent")
     result["verdicts_acked_at_base"] = w.feedback_acked()
-    write_report("3_flapping_2s_x10", result)
+    report(w, "3_flapping_2s_x10", result)
     assert ok, result
     assert_delivery(f)
     assert posted and result["verdict_ids_applied_once"], result
@@ -201,25 +208,29 @@ def test_flapping_link_with_verdicts(world_factory, tmp_path):
 
 
 def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
-    """Scenario 1: a saturated 1 Mbit link (control-message latency), then 30 % loss + 100 ms each way."""
+    """Scenario 1: a saturated 1 Mbit link (control-message latency), then 30 % loss + 100 ms each way,
+    with the guarantees asserted while the loss is on: scenes keep arriving, each stored once, none
+    acked that the base lacks, and the operator's verdicts posted meanwhile are applied once each,
+    in posting order, before the loss is cleared."""
     frames = make_frames(tmp_path / "frames", 400, seed=1, size=(320, 320))
     w = world_factory(settings=LinkSettings(rate_kbit=1000), outbox={"max_count": 200, "in_flight": 4})
     w.start_inbox()
+    w.start_ui()
     w.start_filter()
     w.start_camera(frames, fps=6, loop=True)
     assert wait_for(lambda: delivery_facts(w)["delivered"] >= 3, 60), delivery_facts(w)
     phase_a, phase_b = SATURATED_S, LOSSY_S
     out_up, out_down = w.tmp / "lat-up.txt", w.tmp / "lat-down.txt"
     total = phase_a + phase_b + 5
-    w.start("listen-up", "base", "tests.chaos_probe", ["listen", "--connect", BASE_ROUTER, "--key", "probe/up",
+    w.start("listen-up", "base", "tests.chaos_probe", ["listen", "--connect", w.base_router, "--key", "probe/up",
                                                       "--out", str(out_up), "--seconds", str(total + 10)])
-    w.start("listen-down", "robot", "tests.chaos_probe", ["listen", "--connect", ROBOT_ROUTER, "--key", "probe/down",
+    w.start("listen-down", "robot", "tests.chaos_probe", ["listen", "--connect", w.robot_router, "--key", "probe/down",
                                                          "--out", str(out_down), "--seconds", str(total + 10)])
     assert w.procs["listen-up"].wait_for_output("listening", 30) and w.procs["listen-down"].wait_for_output("listening", 30)
     time.sleep(2.0)
-    w.start("ping-up", "robot", "tests.chaos_probe", ["ping", "--connect", ROBOT_ROUTER, "--key", "probe/up",
+    w.start("ping-up", "robot", "tests.chaos_probe", ["ping", "--connect", w.robot_router, "--key", "probe/up",
                                                      "--seconds", str(total)])
-    w.start("ping-down", "base", "tests.chaos_probe", ["ping", "--connect", BASE_ROUTER, "--key", "probe/down",
+    w.start("ping-down", "base", "tests.chaos_probe", ["ping", "--connect", w.base_router, "--key", "probe/down",
                                                       "--seconds", str(total)])
     t_a = time.time() + 3.0                        # after the probes' own start
     a_start = delivery_facts(w)
@@ -227,8 +238,15 @@ def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
     a_end = delivery_facts(w)
     t_b = time.time()
     w.control.set({"loss_pct": 30, "delay_ms": 100})
-    time.sleep(phase_b)
+    posted: list[str] = []
+    while time.time() - t_b < phase_b:            # the operator judges what has arrived, every second
+        if time.time() - t_b < phase_b - LOSSY_SETTLE_S:
+            post_verdicts(w, w.base_scenes()[:40], posted)
+        time.sleep(1.0)
+    # still lossy: every verdict posted is applied before the loss is cleared (bounded)
+    applied_lossy_ok = wait_for(lambda: delivery_facts(w)["feedback_applied"] == len(posted), LOSSY_SETTLE_S)
     b_end = delivery_facts(w)
+    applied_lossy = w.outbox()["applied_feedback"]
     t_b_end = time.time()
     w.procs["camera"].stop()
     w.control.set({"loss_pct": 0, "delay_ms": 0, "rate_kbit": 0})
@@ -247,9 +265,22 @@ def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
               "control_latency_saturated_base_to_robot": lat(down_s, t_a, t_b),
               "control_latency_lossy_robot_to_base": lat(up_s, t_b + 2, t_b_end),
               "control_latency_lossy_base_to_robot": lat(down_s, t_b + 2, t_b_end),
+              "during_loss": {**b_end, "verdicts_posted": len(posted), "verdicts_applied": len(applied_lossy),
+                              "verdict_ids_applied_once": len(applied_lossy) == len(set(applied_lossy)),
+                              "verdicts_applied_in_order": applied_lossy == [v for v in posted if v in applied_lossy],
+                              "all_applied_before_the_loss_cleared": applied_lossy_ok},
               "forwarder": {k: v for k, v in w.control.status().items() if k in ("counters", "tail_dropped")},
               "link_lost_logged": w.procs["robot-router"].output.count("link lost")}
-    write_report("1_loss30_delay100_1mbit", result)
+    report(w, "1_loss30_delay100_1mbit", result)
+    # while the loss was on
+    lossy = result["during_loss"]
+    assert result["scenes_delivered_lossy"] >= 1, result                       # scenes flow through the loss
+    assert lossy["duplicate_rows"] == 0 and lossy["base_rows"] == lossy["delivered"], result   # stored once each
+    assert lossy["acked"] <= lossy["delivered"], result                        # nothing acked that is not stored
+    assert posted and lossy["all_applied_before_the_loss_cleared"], result
+    assert lossy["verdict_ids_applied_once"] and lossy["verdicts_applied_in_order"], result
+    assert result["control_latency_lossy_robot_to_base"]["n"] > 0, result
+    # and after it
     assert ok, result
     assert_delivery(f)
     sat = result["control_latency_saturated_robot_to_base"]
@@ -259,6 +290,7 @@ def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
 
 SATURATED_S = float(os.environ.get("AIRINT_CHAOS_SATURATED_S", "20"))
 LOSSY_S = float(os.environ.get("AIRINT_CHAOS_LOSSY_S", "60"))
+LOSSY_SETTLE_S = 20.0   # verdicts stop this long before the lossy phase ends; they must be applied within it
 
 
 def kbit(w: World, t0: float, t1: float) -> float:
@@ -307,7 +339,7 @@ def test_inbox_and_ui_killed_and_restarted(world_factory, tmp_path):
               "base_down_s": round(t_back - t_kill, 1), "verdicts_posted": len(posted),
               "verdicts_applied": f["feedback_applied"], "verdict_ids_applied_once": len(applied) == len(set(applied)),
               "verdicts_applied_in_order": applied == [v for v in posted if v in applied]}
-    write_report("4_inbox_ui_killed", result)
+    report(w, "4_inbox_ui_killed", result)
     assert ok and applied_ok, result
     assert_delivery(f)
     assert result["selected_while_base_down"] > 0 and result["verdict_ids_applied_once"], result
@@ -355,11 +387,11 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     w.env["AIRINT__TRAINER__HEAD_PERIOD_S"] = "3.0"
     w.start_inbox()
     w.start_ui()
-    trainer_args = ["base", "trainer", "--connect", BASE_ROUTER, "--state-dir", str(w.tmp / "trainer-state")]
+    trainer_args = ["base", "trainer", "--connect", w.base_router, "--state-dir", str(w.tmp / "trainer-state")]
     trainer = w.start("trainer", "base", "cli", trainer_args)
     w.start_filter()
     det = w.start("detector", "robot", "cli",
-                  ["robot", "detector", "--robot-id", ROBOT, "--connect", ROBOT_ROUTER, "--state-dir", str(w.state)])
+                  ["robot", "detector", "--robot-id", ROBOT, "--connect", w.robot_router, "--state-dir", str(w.state)])
     assert trainer.wait_for_output("listening on", 180), trainer.output
     assert det.wait_for_output("head from", 180), det.output
     w.start_camera(frames, fps=2, loop=True)
@@ -407,7 +439,7 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
               "robot_router_restarts_outage_to_catch_up": restarts_to_catch_up,
               "measured_by": "head_applied_at in the detector's status (robot clock) - the link's return; "
                              "base_saw_it: when the base inbox had stored that status (period 0.5 s)"}
-    write_report("4b_trainer_heads_outage_restart", result)
+    report(w, "4b_trainer_heads_outage_restart", result)
     assert caught_up and after_ok, result
     # the weights guarantee (issue 17; docs/link.md): the latest head runs on the robot within 10 s of
     # the link's return, however many times the robot router restarted meanwhile (5 s is the stretch
