@@ -1,7 +1,7 @@
 """``airint link router --side robot|base``: the two routers of the topology (docs/link.md).
 
 The robot router watches its links and re-executes itself when zenoh 1.10's routing comes back
-stuck (see :func:`watch_links`).
+stuck: :func:`watch_links` feeds the :class:`~services.link.watchdog.LinkWatchdog`.
 """
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import sys
 import time
 
 from shared.logs import setup_logging
+from services.link.watchdog import LinkWatchdog, Thresholds
 
 
 def main(cfg, side: str, listen: list[str] | None, link_addr: str | None) -> int:
@@ -57,10 +58,20 @@ def main(cfg, side: str, listen: list[str] | None, link_addr: str | None) -> int
     pong = session.declare_queryable(ping_key, lambda q: q.reply(ping_key, b"pong", express=True)) \
         if side == "base" else None
     probe = PathProbe(session, ping_key, lease_s, stop) if side == "robot" else None
-    reopen = watch_links(session, log, stop, bands, lease_s,
-                         (lambda: bool(peer_tokens)) if side == "robot" else None, probe,
-                         cfg.link.fresh_answer_ms / 1000.0,
-                         split_link(link_addr or cfg.link.relay_listen) if side == "robot" else None)
+    # The other direction: the base router puts a beat every 0.5 s on the control band and the robot
+    # router subscribes to it. A query's reply retraces the query's path, so the ping cannot see
+    # what a link reset did under zenoh 1.10.2 (chaos scenario 6): the robot router's subscriptions
+    # never re-declared to the base, every put base -> robot (acks, verdicts, heads) lost, pings
+    # still answered.
+    beat_key = f"{keys.prefix}/base/router/beat"
+    beat = Beat(session, beat_key, stop) if side == "base" else None
+    heard = Heard(session, beat_key) if side == "robot" else None
+    watchdog = LinkWatchdog(bands, Thresholds.from_lease(lease_s, cfg.link.fresh_answer_ms / 1000.0))
+    reopen = watch_links(session, log, stop, watchdog, (lambda: bool(peer_tokens)) if side == "robot" else None,
+                         probe, split_link(link_addr or cfg.link.relay_listen) if side == "robot" else None, heard)
+    for b in (beat, heard):
+        if b is not None:
+            b.close()
 
     def close() -> None:
         for d in (watched, token, pong):
@@ -163,7 +174,7 @@ def link_view(session) -> tuple[set[str], set[tuple]]:
 
 
 class PathProbe:
-    """Queries the base router's ping every 0.5 s; remembers when each priority last got an answer.
+    """Queries the base router's ping every 0.5 s; remembers when it last got an answer.
 
     The queries overlap (each waits up to ``timeout_s`` for its answer in a callback), so on a link
     that comes back the next ping leaves within 0.5 s, not after a pending one's timeout.
@@ -178,14 +189,13 @@ class PathProbe:
         import threading
 
         self.session, self.key, self.timeout_s, self.stop = session, key, timeout_s, stop
-        self.last_ok = {p: time.monotonic() for p in self.PRIORITIES}
-        self.last_answer = float("-inf")  # monotonic time of the last answer (never re-armed)
+        self.last_answer = float("-inf")  # monotonic time of the last answer (the watchdog reads it)
         threading.Thread(target=self._run, daemon=True, name="path-probe").start()
 
     def _answered(self, name: str):
         def on_reply(reply) -> None:  # zenoh's callback thread: only stamp and return
             if reply.ok is not None:
-                self.last_ok[name] = self.last_answer = time.monotonic()
+                self.last_answer = time.monotonic()
         return on_reply
 
     def _run(self) -> None:
@@ -200,35 +210,66 @@ class PathProbe:
                     return
             self.stop.wait(self.PERIOD_S)
 
-    def silent_s(self) -> float:
-        """Seconds since the least recently answered band last answered."""
-        return time.monotonic() - min(self.last_ok.values())
 
-    def answered_since(self, t: float) -> bool:
-        return self.last_answer >= t
+class Beat:
+    """The base router's beat: a put on ``key`` every ``PERIOD_S`` on the control band (dropped,
+    not queued, when the link is congested: only the latest matters)."""
 
-    def rearm(self) -> None:
-        self.last_ok = dict.fromkeys(self.last_ok, time.monotonic())
+    PERIOD_S = 0.5
+
+    def __init__(self, session, key: str, stop):
+        import threading
+
+        import zenoh
+
+        self.pub = session.declare_publisher(key, priority=zenoh.Priority.INTERACTIVE_HIGH,
+                                             congestion_control=zenoh.CongestionControl.DROP, express=True)
+        self.stop = stop
+        self.thread = threading.Thread(target=self._run, daemon=True, name="beat")
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.wait(self.PERIOD_S):
+            try:
+                self.pub.put(b"beat")
+            except Exception:  # a closing session: the router is ending anyway
+                return
+
+    def close(self) -> None:
+        try:
+            self.pub.undeclare()
+        except Exception:
+            pass
 
 
-def watch_links(session, log, stop, bands: set[str], missing_s: float, peer_visible=None,
-                probe: PathProbe | None = None, fresh_s: float | None = None,
-                reach: tuple[str, int] | None = None) -> bool:
-    """Log the link's routers and per-band links until ``stop``; True = reopen the session.
+class Heard:
+    """The robot router's ear for the base router's beat: when it last arrived (monotonic)."""
 
-    Seen with zenoh 1.10 after blackouts longer than the lease: the robot router keeps a transport
-    to the base router with no link left at all (or without one band's link) and never rebuilds
-    it, so weights, acks and verdicts have no path. A band missing for ``missing_s`` while that
-    transport exists therefore restarts the router (its clients reconnect within their retry
-    period), and so does a link up for ``fresh_s`` (default ``missing_s``) without one ping
-    answer, up for ``2 * missing_s`` without the base router's token, or silent for
-    ``4 * missing_s``.
-    ``bands`` is empty on the base side, which only listens. ``reach``: the link's far end
-    (host, port); a missing band restarts only once a TCP connection to it succeeds.
+    def __init__(self, session, key: str):
+        self.last = float("-inf")
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample) -> None:  # zenoh's callback thread: only stamp and return
+        self.last = time.monotonic()
+
+    def close(self) -> None:
+        try:
+            self.sub.undeclare()
+        except Exception:
+            pass
+
+
+def watch_links(session, log, stop, watchdog: LinkWatchdog, peer_visible=None, probe: PathProbe | None = None,
+                reach: tuple[str, int] | None = None, heard: Heard | None = None) -> bool:
+    """Log the link's routers and per-band links and feed ``watchdog`` (services/link/watchdog.py)
+    until ``stop``; True = reopen the session (the watchdog said restart).
+
+    ``reach``: the link's far end (host, port); a restart for a missing band happens only once a
+    TCP connection to it succeeds.
     """
     routers: set[str] = set()
     links: set[tuple] = set()
-    missing_since = unseen_since = up_since = None
+    state = watchdog.state
     while not stop.wait(0.25):
         now_routers, now_links = link_view(session)
         for z in sorted(now_routers - routers):
@@ -240,43 +281,18 @@ def watch_links(session, log, stop, bands: set[str], missing_s: float, peer_visi
         for ln in sorted(links - now_links):
             log.info("link band %s down: %s -> %s", *ln[1:])
         routers, links = now_routers, now_links
-        lacking = bands - {ln[1] for ln in links} if routers and bands else set()
-        if lacking:
-            missing_since = missing_since or time.monotonic()
-            if time.monotonic() - missing_since > missing_s:
-                log.warning("link band(s) %s missing for %.1f s while the base is reachable", ",".join(sorted(lacking)),
-                            missing_s)
-                if reach is not None:
-                    # Restart only once the link carries again: a router restarted during the outage
-                    # often got its links back without query routing (zenoh 1.10) and had to restart
-                    # again, one restarted with the link up never did.
-                    log.info("waiting for the link to carry (TCP to %s:%d) before restarting", *reach)
-                    if not wait_reachable(*reach, stop):
-                        return False  # stopped meanwhile
-                return True
-        else:
-            missing_since = None
-        up_since = (up_since or time.monotonic()) if routers and links else None
-        if probe is not None:
-            if not (routers and links):
-                probe.rearm()  # a link that is down is not a stuck link
-            elif time.monotonic() - up_since > (fresh_s or missing_s) and not probe.answered_since(up_since):
-                # A fresh link answers a ping within milliseconds (a lossy one within a second or so);
-                # a router that re-executed during an outage often got links back without query
-                # routing (zenoh 1.10), and a second restart with the link up has always fixed it.
-                log.warning("link up for %.1f s and the base router never answered: routing did not come back",
-                            fresh_s or missing_s)
-                return True
-            elif probe.silent_s() > 4 * missing_s:
-                log.warning("link up but the base router has not answered for %.1f s: routing is stuck",
-                            probe.silent_s())
-                return True
-        if peer_visible is not None and routers and links and not peer_visible():
-            unseen_since = unseen_since or time.monotonic()
-            if time.monotonic() - unseen_since > 2 * missing_s:
-                log.warning("link up for %.1f s but the base router's liveliness token is not seen: routing did "
-                            "not come back", 2 * missing_s)
-                return True
-        else:
-            unseen_since = None
+        restart = watchdog.observe(time.monotonic(), bool(routers), {ln[1] for ln in links},
+                                   probe.last_answer if probe is not None else None,
+                                   peer_visible() if peer_visible is not None else None,
+                                   heard.last if heard is not None else None, frozenset(links))
+        if watchdog.state != state:
+            log.info("watchdog: %s -> %s", state.value, watchdog.state.value)
+            state = watchdog.state
+        if restart is not None:
+            log.warning("watchdog: restart (%s): %s", restart.reason, restart.message)
+            if restart.wait_reachable and reach is not None:
+                log.info("waiting for the link to carry (TCP to %s:%d) before restarting", *reach)
+                if not wait_reachable(*reach, stop):
+                    return False  # stopped meanwhile
+            return True
     return False
