@@ -207,6 +207,48 @@ def test_flapping_link_with_verdicts(world_factory, tmp_path):
     assert result["verdicts_applied_in_order"], result
 
 
+def test_a_reset_of_every_connection_mid_traffic(world_factory, tmp_path):
+    """Scenario 6: every TCP connection of the link cut at once (an access point rebooting, a NAT
+    rebinding) while scenes stream and verdicts are posted: both directions must work again within
+    10 s, scenes robot -> base (stored) and verdicts base -> robot (applied), then everything once."""
+    frames = make_frames(tmp_path / "frames", 300, seed=7)
+    w = world_factory(outbox={"max_count": 200})
+    w.start_inbox()
+    w.start_ui()
+    w.start_filter()
+    w.start_camera(frames, fps=4)
+    assert wait_for(lambda: delivery_facts(w)["delivered"] >= 5, 60), delivery_facts(w)
+    posted: list[str] = []
+    post_verdicts(w, w.base_scenes()[:3], posted)
+    assert wait_for(lambda: delivery_facts(w)["feedback_applied"] == len(posted), 20), delivery_facts(w)
+    w.control.reset()
+    t_reset = time.time()
+    delivered_at_reset = delivery_facts(w)["delivered"]
+    scenes_ok = wait_for(lambda: delivery_facts(w)["delivered"] > delivered_at_reset + 2, 10)
+    t_scenes = time.time()
+    post_verdicts(w, w.base_scenes()[3:6], posted)   # judged after the reset: they must reach the robot
+    t_posted = time.time()
+    verdicts_ok = wait_for(lambda: delivery_facts(w)["feedback_applied"] == len(posted), 10)
+    t_verdicts = time.time()
+    w.procs["camera"].stop()
+    ok = wait_for(lambda: drained(w), 90)
+    f = delivery_facts(w)
+    applied = w.outbox()["applied_feedback"]
+    result = {**f, "scenes_again_after_reset_s": round(t_scenes - t_reset, 2) if scenes_ok else None,
+              "verdicts_posted": len(posted), "verdicts_applied_after_s": round(t_verdicts - t_posted, 2)
+              if verdicts_ok else None,
+              "verdicts_applied_in_order": applied == [v for v in posted if v in applied],
+              "robot_router_restarts": w.procs["robot-router"].output.count("re-executing"),
+              "router_logs": [l.strip() for n in ("robot-router", "base-router") for l in w.procs[n].lines
+                              if "link" in l or "watchdog" in l][-14:]}
+    report(w, "6_reset_mid_traffic", result)
+    assert scenes_ok and verdicts_ok, result                          # both directions within 10 s
+    assert ok, result
+    assert_delivery(f)
+    assert f["feedback_applied"] == len(posted) and len(applied) == len(set(applied)), result
+    assert result["verdicts_applied_in_order"], result
+
+
 def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
     """Scenario 1: a saturated 1 Mbit link (control-message latency), then 30 % loss + 100 ms each way,
     with the guarantees asserted while the loss is on: scenes keep arriving, each stored once, none
