@@ -30,7 +30,7 @@ may bring the new links before the old ones are gone). It restarts the router wh
    sends every 0.5 s that the robot router subscribes to. A ping's reply retraces its query's
    path, so only the beat shows that puts base -> robot are routed: after a link reset zenoh
    1.10.2 kept answering pings while no subscription of the robot side was declared to the base
-   any more (chaos scenario 6; ``research/link_recovery.py``).
+   any more (chaos scenario 6; bare routers after an early reset: ``research/link_recovery.py``).
 6. ``token-unseen``: links up for ``token_unseen_s`` without the base router's liveliness token.
 
 Checks 2-3 need the ping probe (``last_answer`` given), 4-5 the beat (``last_heard``), 6 the
