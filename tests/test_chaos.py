@@ -16,7 +16,6 @@ import time
 import pytest
 
 from services.link.emulator import LinkSettings, parse_schedule
-from services.robot.outbox import Outbox
 from tests.chaos_env import ROBOT, RelayWorld, World, latency_samples, make_frames, wait_for, write_report
 from tests.chaos_helpers import percentiles
 
@@ -119,12 +118,9 @@ def test_blackout_during_a_burst(world_factory, tmp_path):
     assert f["evicted"] > 0, f                                         # it did overflow
     assert during["delivered"] == before["delivered"] or during["delivered"] - before["delivered"] <= 4, result
     assert order, result
-    if not result["descending_after_restore"] and not hasattr(Outbox, "resend_now"):
-        # Scenes the outbox re-sent into the dead link shortly before it returned wait out their resend
-        # timer while lower ones go first. Needs the filter to re-send at once when the base inbox's
-        # liveliness token reappears (docs/link.md, "Known gaps").
-        pytest.xfail(f"arrival order after the outage is not strictly descending: {result['scores_after_restore']}")
-    assert result["descending_after_restore"], result                 # the best first after the outage
+    # the best first after the outage (the filter re-sends at once, best first, when the base inbox's
+    # liveliness token reappears: Outbox.resend_now; docs/link.md, "Known gaps")
+    assert result["descending_after_restore"], result
 
 
 def post_verdicts(w: World, scenes: list[dict], posted: list[str]) -> None:

@@ -284,8 +284,8 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
                 first_head_at = None
                 publish(f"new class, {steps} iterations after its imprint; loss {core.ft.last_loss:.3f}")
             elif core.changed_since_publish and first_head_at is None and now - last_pub >= period:
-                publish(f"iteration {core.ft.iteration}, loss {core.ft.last_loss:.3f}; next in {min(2 * period, t.head_period_max_s):.0f} s")
                 period = min(2 * period, max(t.head_period_s, t.head_period_max_s))
+                publish(f"iteration {core.ft.iteration}, loss {core.ft.last_loss:.3f}; next in {period:.0f} s")
             if now - last_status >= t.status_period_s:
                 status_pub.put(core.status(meter.rate()).encode())
                 last_status = now
