@@ -232,12 +232,15 @@ class World:
             db.close()
         return [dict(r) for r in rows]
 
-    def close(self) -> None:
+    def _stop_processes(self) -> None:
         for p in reversed(list(self.procs.values())):
             try:
                 p.stop(timeout=10)
             except Exception:
                 pass
+
+    def close(self) -> None:
+        self._stop_processes()
         if self.server is not None:
             self.server.shutdown()
         if self.control is not None:
@@ -275,11 +278,7 @@ class RelayWorld(World):
         return self._http(method, path, body, timeout)
 
     def close(self) -> None:
-        for p in reversed(list(self.procs.values())):
-            try:
-                p.stop(timeout=10)
-            except Exception:
-                pass
+        self._stop_processes()
         if self.relay is not None:
             self.relay.close()
 

@@ -7,6 +7,15 @@ from shared.config import load_config
 from benchmarks.runner import bench_mission, write_markdown
 
 
+def results_of(**parts) -> dict:
+    """A results.json as `make bench` writes it: a fixed machine and filter, and ``parts``."""
+    return {"machine": {"processor": "x", "cpus": 2, "torch": "t", "torch_threads": 1, "date": "d"},
+            "filter": {"input_size": 320, "memory_size": 100, "frames_per_s": 20.0, "target_frames_per_s": 20,
+                       "backbone_ms_median": 36.0, "memory_ms_median": 7.0, "memory_to_backbone": 0.19,
+                       "feature_shape": [320, 10, 10]},
+            "memory": {}, "mission": {}, "detector": {"skipped": "no checkpoint"}, **parts}
+
+
 def test_default_mission_figures_and_table(tmp_path):
     cfg = load_config(env={})
     mi = bench_mission(cfg, max_frames=60)
@@ -15,11 +24,7 @@ def test_default_mission_figures_and_table(tmp_path):
     if mi["interesting"]:
         assert set(mi["aucop"]) == set(mi["aucop_random"]) and len(mi["aucop"]) == 3
         assert all(0.0 <= v <= 1.0 for v in mi["aucop"].values())
-    results = {"machine": {"processor": "x", "cpus": 2, "torch": "t", "torch_threads": 1, "date": "d"},
-               "filter": {"input_size": 320, "memory_size": 100, "frames_per_s": 20.0, "target_frames_per_s": 20,
-                          "backbone_ms_median": 36.0, "memory_ms_median": 7.0, "memory_to_backbone": 0.19,
-                          "feature_shape": [320, 10, 10]},
-               "memory": {}, "mission": mi, "detector": {"skipped": "no checkpoint"}}
+    results = results_of(mission=mi)
     write_markdown(results, tmp_path / "README.md")
     text = (tmp_path / "README.md").read_text()
     assert f"default mission ({mi['frames']} frames" in text and "detector | skipped: no checkpoint" in text
@@ -32,11 +37,7 @@ def test_detector_rows_name_the_bare_imprint_beside_the_default(tmp_path):
            "annotation_to_robot_head_s": 0.8, "head_payload_bytes": 77000, "head_payload_bytes_20_classes": 108000,
            "bare_imprint": {"annotation_to_detection_s": 1.01, "annotation_to_any_box_s": 0.81,
                             "annotation_to_robot_head_s": 0.4}}
-    results = {"machine": {"processor": "x", "cpus": 2, "torch": "t", "torch_threads": 1, "date": "d"},
-               "filter": {"input_size": 320, "memory_size": 100, "frames_per_s": 20.0, "target_frames_per_s": 20,
-                          "backbone_ms_median": 36.0, "memory_ms_median": 7.0, "memory_to_backbone": 0.19,
-                          "feature_shape": [320, 10, 10]},
-               "memory": {}, "mission": {}, "detector": det}
+    results = results_of(detector=det)
     write_markdown(results, tmp_path / "README.md")
     rows = [r for r in (tmp_path / "README.md").read_text().splitlines() if "annotation -> robot-side box" in r
             or "bare imprint" in r]
@@ -57,11 +58,7 @@ def test_protocol_figures_keep_the_wire_bytes_and_name_the_bad_field(tmp_path):
         assert row["scene_bytes_identical"] and row["frame_bytes_identical"]
         assert "ACCEPTED" not in row["errors"].values() and row["scene_decode_us"] > 0
     assert 25_000 < pr["jpeg_bytes"] < 40_000 and len(markdown_table(pr)) == 4 + len(pr["candidates"])
-    results = {"machine": {"processor": "x", "cpus": 2, "torch": "t", "torch_threads": 1, "date": "d"},
-               "filter": {"input_size": 320, "memory_size": 100, "frames_per_s": 20.0, "target_frames_per_s": 20,
-                          "backbone_ms_median": 36.0, "memory_ms_median": 7.0, "memory_to_backbone": 0.19,
-                          "feature_shape": [320, 10, 10]},
-               "memory": {}, "mission": {}, "detector": {"skipped": "no checkpoint"}, "protocol": pr}
+    results = results_of(protocol=pr)
     write_markdown(results, tmp_path / "README.md")
     rows = [r for r in (tmp_path / "README.md").read_text().splitlines() if r.startswith("| wire ")]
     assert len(rows) == 2 and all("shared/wire/protocol.py (" in r and "pydantic" in r for r in rows)
@@ -74,11 +71,7 @@ def test_the_link_rows_give_the_budget_and_every_key(tmp_path):
                         "bytes": 404_000},
                        {"name": "framing, declarations, keep-alive, ping", "direction": "down", "key": "",
                         "messages": None, "bytes": 76_000}]}
-    results = {"machine": {"processor": "x", "cpus": 2, "torch": "t", "torch_threads": 1, "date": "d"},
-               "filter": {"input_size": 320, "memory_size": 100, "frames_per_s": 20.0, "target_frames_per_s": 20,
-                          "backbone_ms_median": 36.0, "memory_ms_median": 7.0, "memory_to_backbone": 0.19,
-                          "feature_shape": [320, 10, 10]},
-               "memory": {}, "mission": {}, "detector": {"skipped": "no checkpoint"}, "link": link}
+    results = results_of(link=link)
     write_markdown(results, tmp_path / "README.md")
     rows = [r for r in (tmp_path / "README.md").read_text().splitlines() if r.startswith("| link bytes")]
     assert rows == ["| link bytes / the scenes' JPEG bytes, short mission (10 aquarium images x 2 passes at 6 fps, "
