@@ -132,7 +132,9 @@ def test_reset_cuts_and_the_link_comes_straight_back(routers):
             from services.link.router import link_view
             pytest.xfail("bare zenoh routers reconnected after the reset but routed nothing for 10 s "
                          f"(links: {sorted(b for _, b, _, _ in link_view(routers.robot)[1])})")
-        write_link_report("relay_reset", {"messages_again_after_s": round(min(g for g in c.got if g > t + 0.2) - t, 2)})
+        again = min(g for g in c.got if g > t + 0.2) - t
+        write_link_report("relay_reset", {"messages_again_after_s": round(again, 2)})
+        assert again <= 2.0, again                                    # reconnect retry 0.5 s (measured: 0.2 s)
     finally:
         c.close()
 
