@@ -113,22 +113,17 @@ class LinkWatchdog:
                                f"{self.t.band_missing_s:.1f} s while the base is reachable", True)
         else:
             self.missing_since = None
-        if last_answer is not None and up:
-            if now - self.up_since > self.t.fresh_answer_s and not answered:
-                return Restart("never-answered", f"link up for {self.t.fresh_answer_s:.1f} s and the base router "
-                               "never answered: routing did not come back", False)
-            silent = now - max(last_answer, self.last_down)
+        for last, got, never, quiet, what in (
+                (last_answer, answered, "never-answered", "silent", "answered (ping): routing did not come back"),
+                (last_heard, heard, "never-heard", "unheard", "been heard (beat): puts base -> robot are not routed")):
+            if last is None or not up:   # not watched, or nothing up to verify
+                continue
+            if now - self.up_since > self.t.fresh_answer_s and not got:
+                return Restart(never, f"link up for {self.t.fresh_answer_s:.1f} s and the base router has never {what}",
+                               False)
+            silent = now - max(last, self.last_down)
             if silent > self.t.silent_s:
-                return Restart("silent", f"link up but the base router has not answered for {silent:.1f} s: "
-                               "routing is stuck", False)
-        if last_heard is not None and up:
-            if now - self.up_since > self.t.fresh_answer_s and not heard:
-                return Restart("never-heard", f"link up for {self.t.fresh_answer_s:.1f} s and the base router's beat "
-                               "never arrived: puts base -> robot are not routed", False)
-            unheard = now - max(last_heard, self.last_down)
-            if unheard > self.t.silent_s:
-                return Restart("unheard", f"link up but the base router's beat has not arrived for {unheard:.1f} s: "
-                               "puts base -> robot are not routed", False)
+                return Restart(quiet, f"link up but the base router has not {what} for {silent:.1f} s", False)
         if peer_visible is not None and up and not peer_visible:
             self.unseen_since = self.unseen_since if self.unseen_since is not None else now
             if now - self.unseen_since > self.t.token_unseen_s:
