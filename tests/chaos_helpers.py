@@ -76,7 +76,16 @@ class TwoRouters:
         self.robot_endpoint = f"tcp/127.0.0.1:{self.robot_port}"
         self.base = zenoh.open(topology.base_router_config(base_cfg, [self.base_endpoint], f"127.0.0.1:{self.link_port}"))
         self.relay = RelayThread(("127.0.0.1", self.link_port), settings)
-        self.robot = zenoh.open(topology.robot_router_config(robot_cfg, [self.robot_endpoint], self.relay.endpoint))
+        self._robot_conf = lambda: topology.robot_router_config(robot_cfg, [self.robot_endpoint], self.relay.endpoint)
+        self.robot = zenoh.open(self._robot_conf())
+        self.restarts = 0
+
+    def restart_robot(self) -> None:
+        """Close and reopen the robot router with the same config: what ``services.link.watchdog``
+        makes the product's robot router do (a re-exec) when the base never answers on new links."""
+        self.robot.close()
+        self.robot = zenoh.open(self._robot_conf())
+        self.restarts += 1
 
     def linked(self) -> bool:
         """The robot router has a transport to the base with at least one link (zenoh may keep a

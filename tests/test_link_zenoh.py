@@ -58,18 +58,22 @@ class Counter:
             i += 1
             time.sleep(0.05)
 
-    def wait_flowing(self, timeout: float = 15.0) -> None:
-        """Messages cross the two bare routers before the test starts; else xfail, naming the links.
+    def wait_flowing(self, timeout: float = 6.0) -> None:
+        """Messages cross before the test starts; if none does, restart the robot router once, as the
+        product's watchdog does (``never-answered``), and fail if still none crosses.
 
-        Seen once in a full CI run (2026-12-15): the routers had a transport with a link, yet
-        nothing on the control band came through for 10 s, the same zenoh 1.10.2 router-to-router
-        gap as after a blackout (docs/link.md, "Known gaps"; the product's robot router probes and
-        restarts, chaos scenario 4b covers it).
+        zenoh 1.10.2 sometimes links two fresh routers without routing (1 start in 120 in
+        bench/link_recovery; a CI run on 2026-12-15); the product repairs that by restarting, and
+        the report records when this test needed it.
         """
-        if not wait_until(lambda: len(self.got) > 5, timeout):
-            from services.link.router import link_view
-            pytest.xfail(f"bare zenoh routers linked but routed nothing in {timeout:.0f} s "
-                         f"(links: {sorted(b for _, b, _, _ in link_view(self.t.robot)[1])})")
+        if wait_until(lambda: len(self.got) > 5, timeout):
+            return
+        self.t.restart_robot()
+        n = len(self.got)
+        from services.link.router import link_view
+        assert wait_until(lambda: len(self.got) > n + 5, timeout), (
+            f"two fresh routers linked but routed nothing in {timeout:.0f} s, nor after a restart of the robot "
+            f"router (links: {sorted(b for _, b, _, _ in link_view(self.t.robot)[1])})")
 
     def flowing_since(self, t: float) -> bool:
         return any(g > t for g in self.got)
@@ -101,15 +105,11 @@ def test_blackhole_is_noticed_within_the_lease_and_recovered_within_a_second_or_
         time.sleep(max(0.0, 6.0 - noticed))
         routers.relay.control.set({"up": True})
         t_up = time.time()
-        if not wait_until(lambda: c.flowing_since(t_up), 10):
-            # These are bare zenoh routers: 1.10.2's router-to-router reconnection sometimes stays
-            # stuck after a blackout (docs/link.md, "Known gaps"; seen once in a full CI run).
-            # `airint link router --side robot` detects that with its probe and restarts; chaos
-            # scenario 4b asserts recovery through it. Reported, not hidden.
-            pytest.xfail("bare zenoh routers did not route again within 10 s of the link's return")
+        assert wait_until(lambda: c.flowing_since(t_up), 10), "no message within 10 s of the link's return"
         recovered = min(g for g in c.got if g > t_up) - t_up
         write_link_report("relay_blackhole_6s", {"noticed_after_s": round(noticed, 2),
-                                                 "messages_again_after_s": round(recovered, 2)})
+                                                 "messages_again_after_s": round(recovered, 2),
+                                                 "restarts_at_start": routers.restarts})
         assert 2.0 <= noticed <= 5.0, noticed
         assert recovered <= 2.0, recovered                           # connect retry 0.5 s
     finally:
@@ -121,22 +121,34 @@ def test_reset_cuts_and_the_link_comes_straight_back(routers):
     c = Counter(routers)
     try:
         c.wait_flowing()
+        # A reset within the first second of routing leaves base -> robot silent for good (the
+        # reproduction below); after 3 s of traffic bare routers came back in 20 runs of 20
+        # (bench/link_recovery). This test guards the config's reconnection in that regime.
+        time.sleep(3.0)
         before = routers.relay.control.status()["accepted"]
         routers.relay.control.reset()
         t = time.time()
         assert wait_until(lambda: routers.relay.control.status()["accepted"] >= before + 2, 5)
-        if not wait_until(lambda: c.flowing_since(t + 0.2), 10):
-            # The routers reconnected (above) but route nothing: the same zenoh 1.10.2 gap as after
-            # a blackout (docs/link.md, "Known gaps"; seen once in a full CI run on 2026-12-16).
-            # The product's robot router probes and restarts; chaos scenario 4b asserts that.
-            from services.link.router import link_view
-            pytest.xfail("bare zenoh routers reconnected after the reset but routed nothing for 10 s "
-                         f"(links: {sorted(b for _, b, _, _ in link_view(routers.robot)[1])})")
+        assert wait_until(lambda: c.flowing_since(t + 0.2), 10), "no message within 10 s of the reset"
         again = min(g for g in c.got if g > t + 0.2) - t
-        write_link_report("relay_reset", {"messages_again_after_s": round(again, 2)})
+        write_link_report("relay_reset", {"messages_again_after_s": round(again, 2),
+                                          "restarts_at_start": routers.restarts})
         assert again <= 2.0, again                                    # reconnect retry 0.5 s (measured: 0.2 s)
     finally:
         c.close()
+
+
+@pytest.mark.xfail(reason="zenoh 1.10.2 upstream: two routers reset within their first second of routing "
+                          "route robot -> base again but never base -> robot (20 of 20 runs, bench/link_recovery; "
+                          "the product's watchdog restarts on the base router's beat)", strict=False)
+def test_upstream_reproduction_reset_right_after_first_routing():
+    """Reproduction of the stuck state behind the watchdog's beat rule: the product's two router
+    configs, no watchdog, every connection reset as soon as one message crossed each way."""
+    from research.link_recovery import one_run
+
+    run = one_run("bands", "reset", give_up_s=10.0, warmup_s=0.0)
+    write_link_report("upstream_reset_after_first_routing", run)
+    assert run["result"] == "recovered", run
 
 
 def test_priority_links_keep_control_messages_ahead_of_scenes():
@@ -152,17 +164,15 @@ def test_priority_links_keep_control_messages_ahead_of_scenes():
                                  "tcp_connections": conns, "attempt": attempt}
             finally:
                 t.close()
-            # Nothing at all crossed (no control message either way): zenoh 1.10.2's first
-            # connection over two priority links sometimes routes nothing (docs/link.md, "Known
-            # gaps"; seen in a CI run on 2026-12-16). The product's robot router probes and
-            # restarts; these bare routers get one fresh start, as that restart would give them.
+            # Nothing at all crossed (no control message either way): two fresh zenoh 1.10.2 routers
+            # sometimes link without routing (see Counter.wait_flowing). The product's watchdog
+            # restarts the robot router; these get one fresh start, as that restart would give them.
             if figures[name]["up"]["n"] or figures[name]["down"]["n"]:
                 break
     write_link_report("priority_links_1mbit_saturated", figures)
     for name in figures:
-        if not (figures[name]["up"]["n"] or figures[name]["down"]["n"]):
-            pytest.xfail(f"bare zenoh routers ({name}) linked twice but routed nothing (docs/link.md, "
-                         f"'Known gaps'): {figures}")
+        assert figures[name]["up"]["n"] or figures[name]["down"]["n"], (
+            f"{name}: two fresh starts linked but routed nothing either way: {figures}")
     one, split = figures["one_link"], figures["link_per_priority_band"]
     assert one["tcp_connections"] == 1 and split["tcp_connections"] == 2, figures
     assert split["up"]["lost"] == 0 and split["up"]["p99"] <= 0.5, figures      # behind bulk, same direction
