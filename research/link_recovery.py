@@ -13,7 +13,7 @@ watchdog exists to repair.
 Faults (the chaos suite's profiles): ``blackout`` (the link down for 6 s, longer than the 3-s lease),
 ``flapping`` (2 s down / 2 s up, 5 times; measured from the last return), ``reset`` (every TCP
 connection cut at once).
-Topologies (``VARIANTS``; all but the last two keep a robot router, so robot-local traffic has a path
+Topologies (``VARIANTS``; all but the two ``-of-base`` ones keep a robot router, so robot-local traffic has a path
 while the link is down, which ``local_in_outage`` counts during a blackout):
 
 - ``bands``: the product's configs, one link per priority band, the robot router connects;
@@ -22,6 +22,8 @@ while the link is down, which ``local_in_outage`` counts during a blackout):
   connects through it (bands);
 - ``clients-of-base``: no robot router: the robot's sessions are clients of the base router through
   the link (bands), as a robot with no router of its own would be;
+- ``peers-of-base``: no robot router: the robot's sessions are peers, linked to each other on the
+  robot and to the base router through the link (bands);
 - ``lease-1s`` / ``lease-10s``: the link's lease 1 s or 10 s instead of 3 s (keep-alive 4 per lease);
 - ``retry-backoff``: zenoh's growing connect retry (0.5 s doubling to 4 s) instead of a flat 0.5 s;
 - ``max-links-exact``: ``transport/unicast/max_links`` = the band count, without the spare link.
@@ -55,6 +57,7 @@ class Variant:
     bands: tuple = BANDS
     base_connects: bool = False     # the base router dials through the link (else the robot router does)
     robot_router: bool = True       # False: robot sessions are clients of the base router via the link
+    robot_mode: str = "client"      # without a robot router: "client", or "peer" (robot sessions also link locally)
     link: tuple = ()                # ``[link]`` overrides: (("lease_ms", 1000), ...)
     zenoh: tuple = ()               # json5 inserts on both routers' configs after the product's
 
@@ -64,6 +67,7 @@ VARIANTS = {
     "one-link": Variant(bands=()),
     "base-connects": Variant(base_connects=True),
     "clients-of-base": Variant(robot_router=False),
+    "peers-of-base": Variant(robot_router=False, robot_mode="peer"),
     "lease-1s": Variant(link=(("lease_ms", 1000),)),
     "lease-10s": Variant(link=(("lease_ms", 10000),)),
     "retry-backoff": Variant(zenoh=(("connect/retry", json.dumps({"period_init_ms": 500, "period_max_ms": 4000,
@@ -80,7 +84,7 @@ class Routers:
     several band links must admit them).
     """
 
-    def __init__(self, v: Variant):
+    def __init__(self, v: Variant, settings=None):
         import zenoh
 
         from services.link import topology
@@ -92,20 +96,23 @@ class Routers:
         self.base_connect = [f"tcp/127.0.0.1:{base_port}"]
         self.robot_extra: tuple = ()
         self.robot_zcfg = None          # the robot sessions' [zenoh] section (None: the default)
+        self.robot_mode, self.robot_local = "client", None
         self.robot = None
         if not v.robot_router:
             self.base = zenoh.open(self._tune(topology.base_router_config(cfg, self.base_connect,
                                                                           f"127.0.0.1:{link_port}"), v))
-            self.relay = RelayThread(("127.0.0.1", link_port), control_api=False)
+            self.relay = RelayThread(("127.0.0.1", link_port), settings, control_api=False)
             self.robot_connect = topology.link_endpoints(self.relay.endpoint, v.bands)
             self.robot_extra = (("transport/unicast/max_links", str(len(v.bands) + 1)), *v.zenoh)
+            self.robot_mode = v.robot_mode
+            self.robot_local = f"tcp/127.0.0.1:{robot_port}"   # peers: the first listens, the others connect
             self.robot_zcfg = topology._link_zenoh(cfg)     # the link's lease, keep-alive and retry
             return
         self.robot_connect = [f"tcp/127.0.0.1:{robot_port}"]
         if not v.base_connects:
             self.base = zenoh.open(self._tune(topology.base_router_config(cfg, self.base_connect,
                                                                           f"127.0.0.1:{link_port}"), v))
-            self.relay = RelayThread(("127.0.0.1", link_port), control_api=False)
+            self.relay = RelayThread(("127.0.0.1", link_port), settings, control_api=False)
             self.robot = zenoh.open(self._tune(topology.robot_router_config(cfg, self.robot_connect,
                                                                             self.relay.endpoint), v))
             return
@@ -115,7 +122,7 @@ class Routers:
         robot.insert_json5("connect/endpoints", "[]")
         robot.insert_json5("listen/endpoints", json.dumps(self.robot_connect + [f"tcp/127.0.0.1:{link_port}"]))
         self.robot = zenoh.open(self._tune(robot, v))
-        self.relay = RelayThread(("127.0.0.1", link_port), control_api=False)
+        self.relay = RelayThread(("127.0.0.1", link_port), settings, control_api=False)
         base = topology.base_router_config(cfg, self.base_connect, "127.0.0.1:1")
         base.insert_json5("listen/endpoints", json.dumps(self.base_connect))
         base.insert_json5("connect/endpoints", json.dumps(topology.link_endpoints(self.relay.endpoint, v.bands)))
@@ -137,6 +144,26 @@ class Routers:
         self.relay.close()
 
 
+def robot_session(routers: Routers, first: bool = True):
+    """A robot service's session in this topology (peers: the first listens on the robot, the others
+    connect to it as well as through the link)."""
+    import zenoh
+
+    from shared.config import load_config
+    from shared.wire.bus import zenoh_config
+
+    zcfg = routers.robot_zcfg or load_config(env={}).zenoh
+    if routers.robot_mode == "peer":
+        local = dict(listen=[routers.robot_local]) if first else dict(connect=[routers.robot_local])
+        conf = zenoh_config(zcfg, mode="peer", listen=local.get("listen", []),
+                            connect=routers.robot_connect + local.get("connect", []))
+    else:
+        conf = zenoh_config(zcfg, connect=routers.robot_connect)
+    for key, value in routers.robot_extra:
+        conf.insert_json5(key, value)
+    return zenoh.open(conf)
+
+
 class Counters:
     """A counter each way every 50 ms, and one between two robot sessions; arrival times per direction."""
 
@@ -148,13 +175,7 @@ class Counters:
 
         zcfg = load_config(env={}).zenoh
 
-        def robot_session():
-            conf = zenoh_config(routers.robot_zcfg or zcfg, connect=routers.robot_connect)
-            for key, value in routers.robot_extra:
-                conf.insert_json5(key, value)
-            return zenoh.open(conf)
-
-        self.robot, self.robot2 = robot_session(), robot_session()
+        self.robot, self.robot2 = robot_session(routers, True), robot_session(routers, False)
         self.base = zenoh.open(zenoh_config(zcfg, connect=routers.base_connect))
         self.got = {"up": [], "down": [], "local": []}
         self.subs = [self.base.declare_subscriber("probe/up", lambda s: self.got["up"].append(time.monotonic())),
@@ -244,6 +265,30 @@ def one_run(topology: str, fault: str, give_up_s: float, warmup_s: float = 3.0) 
         routers.close()
 
 
+def priority_run(topology: str, seconds: float = 10.0) -> dict:
+    """Control-band pings both ways while the robot saturates a 1 Mbit/s link with scene-sized puts
+    (``tests.chaos_helpers.control_latency``, as the priority test runs it): does this topology
+    keep control messages ahead of scenes?"""
+    from services.link.emulator import LinkSettings
+    from tests.chaos_helpers import control_latency
+
+    routers = Routers(VARIANTS[topology], LinkSettings(rate_kbit=1000))
+    conns = []
+
+    def open_robot():
+        session = robot_session(routers)
+        time.sleep(1.0)     # its links are up: count the TCP connections across the link
+        conns.append(len(routers.relay.control.status()["connections"]))
+        return session
+
+    try:
+        time.sleep(1.0)
+        figures = control_latency("", routers.base_connect[0], seconds=seconds, open_robot=open_robot)
+        return {"topology": topology, **figures, "tcp_connections": conns[0]}
+    finally:
+        routers.close()
+
+
 def summarise(runs: list[dict]) -> list[dict]:
     rows = []
     for topology in VARIANTS:
@@ -282,9 +327,23 @@ def main(argv=None) -> int:
     ap.add_argument("--give-up", type=float, default=15.0, help="seconds after the return that count as stuck")
     ap.add_argument("--warmup", type=float, default=3.0,
                     help="seconds of traffic both ways before the fault (0: at the first message each way)")
+    ap.add_argument("--priority", action="store_true",
+                    help="instead of faults: control latency behind scenes on a saturated 1 Mbit/s link, per topology")
     ap.add_argument("--json", help="write every run and the summary here")
     args = ap.parse_args(argv)
     setup_logging("link-recovery", "WARNING")
+    if args.priority:
+        rows = []
+        for i in range(args.runs):
+            for topology in args.topologies:
+                r = priority_run(topology)
+                rows.append({"run": i, **r})
+                print(f"run {i + 1}/{args.runs} {topology:16s} up p50 {r['up'].get('p50')} p99 {r['up'].get('p99')} "
+                      f"lost {r['up']['lost']}; down p50 {r['down'].get('p50')} lost {r['down']['lost']}; "
+                      f"{r['bulk_messages']} scenes, {r['tcp_connections']} TCP", flush=True)
+                if args.json:
+                    Path(args.json).write_text(json.dumps({"priority": rows}, indent=1))
+        return 0
     runs: list[dict] = []
     started = time.time()
     for i in range(args.runs):           # interleaved, so a slow spell of the machine hits every cell

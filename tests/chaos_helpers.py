@@ -113,7 +113,7 @@ def percentiles(values: list[float]) -> dict:
 
 
 def control_latency(robot_ep: str, base_ep: str, seconds: float = 8.0, bulk_bytes: int = 30_000, window: int = 4,
-                    pings_per_s: float = 5.0, warmup_s: float = 2.0, qos: str = "weights") -> dict:
+                    pings_per_s: float = 5.0, warmup_s: float = 2.0, qos: str = "weights", open_robot=None) -> dict:
     """Small high-priority pings both ways while the robot saturates robot → base with scene-sized puts.
 
     The bulk sender keeps ``window`` scenes in flight, as the outbox does (``outbox.in_flight``),
@@ -121,10 +121,11 @@ def control_latency(robot_ep: str, base_ep: str, seconds: float = 8.0, bulk_byte
 
     ``up`` is robot → base (the saturated direction: what an ack or a status behind JPEGs sees),
     ``down`` base → robot (weights, verdicts). Latency percentiles in seconds of the pings sent
-    after ``warmup_s``; ``lost`` counts pings that never arrived.
+    after ``warmup_s``; ``lost`` counts pings that never arrived. ``open_robot``: opens the robot
+    side's session instead of a client of ``robot_ep`` (research/link_recovery's topologies).
     """
     zcfg = load_config(env={}).zenoh
-    robot = open_session(zcfg, connect=[robot_ep])
+    robot = open_robot() if open_robot else open_session(zcfg, connect=[robot_ep])
     base = open_session(zcfg, connect=[base_ep])
     seen = {"up": [], "down": []}
     bulk_got = threading.Semaphore(window)
