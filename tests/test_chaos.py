@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sqlite3
 import time
 
 import pytest
@@ -62,9 +63,36 @@ def delivery_facts(w: World) -> dict:
             "duplicate_rows": len(seqs) - len(set(seqs)), "copies_received": sum(r["copies"] for r in rows)}
 
 
-def drained(w: World) -> bool:
-    f = delivery_facts(w)
+def drained(f: dict) -> bool:
     return f["selected"] > 0 and f["waiting"] == 0 and f["delivered"] == f["selected"] - f["evicted"]
+
+
+def settle(w: World, timeout: float, quiet_s: float = 3.0) -> tuple[bool, dict]:
+    """Wait until the outbox is drained and the filter has selected nothing new for ``quiet_s``;
+    (whether it did, the facts of that moment).
+
+    After the camera stops, the filter still scores the frames already on their way to it: a
+    scene selected from one of them, seen after a momentary drain, once failed scenario 4 with
+    ``waiting == 1`` (clean-clone run 4 of 5, 2026-12-18; the filter's log showed it acked before
+    the filter stopped). The facts asserted are therefore taken at a settled moment, not after it.
+    """
+    deadline = time.monotonic() + timeout
+    quiet_from, selected = None, None
+    while time.monotonic() < deadline:
+        try:
+            f = delivery_facts(w)
+        except (sqlite3.Error, OSError):     # a store being written: ask again
+            time.sleep(0.2)
+            continue
+        now = time.monotonic()
+        if not drained(f):
+            quiet_from = None
+        elif quiet_from is None or f["selected"] != selected:
+            quiet_from, selected = now, f["selected"]
+        elif now - quiet_from >= quiet_s:
+            return True, f
+        time.sleep(0.2)
+    return False, delivery_facts(w)
 
 
 def assert_delivery(f: dict) -> None:
@@ -97,9 +125,10 @@ def test_blackout_during_a_burst(world_factory, tmp_path):
     t_up = time.time()
     assert wait_for(lambda: w.procs["base-router"].output.count("link up") >= 2, 30), w.procs["base-router"].output
     t_link = time.time()
-    ok = wait_for(lambda: drained(w), 90)
+    ok = wait_for(lambda: drained(delivery_facts(w)), 90)
     t_drained = time.time()
-    f = delivery_facts(w)
+    settled_ok, f = settle(w, 30)
+    ok = ok and settled_ok
     order = arrival_order_after(w, t_up)
     first_after = min((r["received"] for r in w.base_scenes() if r["received"] >= t_up), default=None)
     result = {**f, "outage_s": round(t_up - t_down, 2), "delivered_before_outage": before["delivered"],
@@ -151,10 +180,12 @@ def test_filter_killed_with_scenes_in_its_outbox(world_factory, tmp_path):
     t_up = time.time()
     filt = w.start_filter()
     assert f"outbox holds {before['waiting']} scenes" in filt.output, (before, filt.output)
-    ok = wait_for(lambda: drained(w), 90)
-    f = delivery_facts(w)
+    ok = wait_for(lambda: drained(delivery_facts(w)), 90)
+    drained_s = round(time.time() - t_up, 1)
+    settled_ok, f = settle(w, 30)
+    ok = ok and settled_ok
     result = {**f, "waiting_at_kill": before["waiting"], "selected_at_kill": before["selected"],
-              "delivered_at_kill": before["delivered"], "drained_after_restore_s": round(time.time() - t_up, 1)}
+              "delivered_at_kill": before["delivered"], "drained_after_restore_s": drained_s}
     report(w, "5_filter_killed_with_outbox", result)
     assert ok, result
     assert before["waiting"] > 0 and f["selected"] == before["selected"], result   # counters survived the kill
@@ -180,16 +211,18 @@ def test_flapping_link_with_verdicts(world_factory, tmp_path):
     w.procs["camera"].stop()
     t_end = time.time()
     selected_flapping = delivery_facts(w)["selected"]
-    ok = wait_for(lambda: drained(w), 90)
+    drained_ok = wait_for(lambda: drained(delivery_facts(w)), 90)
+    t_drained = time.time()
     post_verdicts(w, w.base_scenes()[:60], posted)
     applied_ok = wait_for(lambda: delivery_facts(w)["feedback_applied"] == len(posted), 30)
-    f = delivery_facts(w)
+    settled_ok, f = settle(w, 30)
+    ok = drained_ok and settled_ok
     applied = w.outbox()["applied_feedback"]
     result = {**f, "flaps": 10, "down_s": 2, "up_s": 2, "verdicts_posted": len(posted),
               "verdicts_applied": f["feedback_applied"], "verdict_ids_applied_once": len(applied) == len(set(applied)),
               "verdicts_applied_in_order": applied == [v for v in posted if v in applied],
               "link_lost_logged": w.procs["robot-router"].output.count("link lost"),
-              "drained_after_flapping_s": round(time.time() - t_end, 1)}
+              "drained_after_flapping_s": round(t_drained - t_end, 1)}
     result["selected_during_flapping"] = selected_flapping
     result["ui_redeliveries_logged"] = w.procs["ui"].output.count("appeared: sent")
     result["verdicts_acked_at_base"] = w.feedback_acked()
@@ -227,8 +260,7 @@ def test_a_reset_of_every_connection_mid_traffic(world_factory, tmp_path):
     verdicts_ok = wait_for(lambda: delivery_facts(w)["feedback_applied"] == len(posted), 10)
     t_verdicts = time.time()
     w.procs["camera"].stop()
-    ok = wait_for(lambda: drained(w), 90)
-    f = delivery_facts(w)
+    ok, f = settle(w, 90)
     applied = w.outbox()["applied_feedback"]
     result = {**f, "scenes_again_after_reset_s": round(t_scenes - t_reset, 2) if scenes_ok else None,
               "verdicts_posted": len(posted), "verdicts_applied_after_s": round(t_verdicts - t_posted, 2)
@@ -288,8 +320,7 @@ def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
     t_b_end = time.time()
     w.procs["camera"].stop()
     w.control.set({"loss_pct": 0, "delay_ms": 0, "rate_kbit": 0})
-    ok = wait_for(lambda: drained(w), 120)
-    f = delivery_facts(w)
+    ok, f = settle(w, 120)
     up_s, down_s = latency_samples(out_up), latency_samples(out_down)
 
     def lat(samples, lo, hi):
@@ -369,9 +400,10 @@ def test_inbox_and_ui_killed_and_restarted(world_factory, tmp_path):
     post_verdicts(w, w.base_scenes()[:12], posted)
     time.sleep(4.0)
     w.procs["camera"].stop()
-    ok = wait_for(lambda: drained(w), 90)
+    drained_ok, _ = settle(w, 90)
     applied_ok = wait_for(lambda: delivery_facts(w)["feedback_applied"] == len(posted), 60)
-    f = delivery_facts(w)
+    settled_ok, f = settle(w, 30)
+    ok = drained_ok and settled_ok
     applied = w.outbox()["applied_feedback"]
     result = {**f, "delivered_at_kill": at_kill["delivered"], "selected_while_base_down": during["selected"] - at_kill["selected"],
               "base_down_s": round(t_back - t_kill, 1), "verdicts_posted": len(posted),
