@@ -139,8 +139,9 @@ def test_reset_cuts_and_the_link_comes_straight_back(routers):
 
 
 @pytest.mark.xfail(reason="zenoh 1.10.2 upstream: two routers reset within their first second of routing "
-                          "route robot -> base again but never base -> robot (20 of 20 runs, bench/link_recovery; "
-                          "the product's watchdog restarts on the base router's beat)", strict=False)
+                          "no longer route towards the one that dialled, or not at all (stuck in 20 of 20 runs idle, "
+                          "14 of 20 loaded; bench/link_recovery; the product's watchdog restarts on the base "
+                          "router's beat)", strict=False)
 def test_upstream_reproduction_reset_right_after_first_routing():
     """Reproduction of the stuck state behind the watchdog's beat rule: the product's two router
     configs, no watchdog, every connection reset as soon as one message crossed each way."""
