@@ -2,19 +2,19 @@
 
 Not part of the product (docs/link.md, "Why the watchdog": the rates behind it). Each run builds
 the product's two routers *without* the robot router's watchdog (``Routers``:
-``services.link.topology``'s exact router configs, or one variant of them, in this process, joined
-by the TCP relay on loopback), waits until a counter published on the robot side every 50 ms (control QoS) reaches a
-subscriber on the base side and one published on the base side reaches the robot side, lets them
-flow ``--warmup`` seconds, applies one fault and measures when each counter arrives again after
-the link's return. A run in which either
-direction stays silent for ``--give-up`` seconds after the return counts as *stuck*: the state the
-watchdog exists to repair.
+``services.link.topology``'s exact router configs, or one variant of them, in this process,
+joined by the TCP relay on loopback), waits until a counter published on the robot side every
+50 ms (control QoS) reaches a subscriber on the base side and one published on the base side
+reaches the robot side, lets them flow ``--warmup`` seconds, applies one fault and measures when
+each counter arrives again after the link's return. A run in which either direction stays silent
+for ``--give-up`` seconds after the return counts as *stuck*: the state the watchdog exists to
+repair.
 
 Faults (the chaos suite's profiles): ``blackout`` (the link down for 6 s, longer than the 3-s lease),
 ``flapping`` (2 s down / 2 s up, 5 times; measured from the last return), ``reset`` (every TCP
 connection cut at once).
-Topologies (``VARIANTS``; all but the two ``-of-base`` ones keep a robot router, so robot-local traffic has a path
-while the link is down, which ``local_in_outage`` counts during a blackout):
+Topologies (``VARIANTS``; all but the two ``-of-base`` ones keep a robot router, so robot-local
+traffic has a path while the link is down, which ``local_in_outage`` counts during a blackout):
 
 - ``bands``: the product's configs, one link per priority band, the robot router connects;
 - ``one-link``: one TCP link for every priority;
@@ -56,8 +56,8 @@ class Variant:
 
     bands: tuple = BANDS
     base_connects: bool = False     # the base router dials through the link (else the robot router does)
-    robot_router: bool = True       # False: robot sessions are clients of the base router via the link
-    robot_mode: str = "client"      # without a robot router: "client", or "peer" (robot sessions also link locally)
+    robot_router: bool = True       # False: robot sessions join the base router via the link directly ...
+    robot_mode: str = "client"      # ... as "client"s, or as "peer"s (which also link to each other locally)
     link: tuple = ()                # ``[link]`` overrides: (("lease_ms", 1000), ...)
     zenoh: tuple = ()               # json5 inserts on both routers' configs after the product's
 
@@ -174,7 +174,6 @@ class Counters:
         from shared.wire.bus import qos_kwargs, zenoh_config
 
         zcfg = load_config(env={}).zenoh
-
         self.robot, self.robot2 = robot_session(routers, True), robot_session(routers, False)
         self.base = zenoh.open(zenoh_config(zcfg, connect=routers.base_connect))
         self.got = {"up": [], "down": [], "local": []}
