@@ -62,9 +62,10 @@ class Counter:
         """Messages cross before the test starts; if none does, restart the robot router once, as the
         product's watchdog does (``never-answered``), and fail if still none crosses.
 
-        zenoh 1.10.2 sometimes links two fresh routers without routing (1 start in 120 in
-        bench/link_recovery; a CI run on 2026-12-15); the product repairs that by restarting, and
-        the report records when this test needed it.
+        zenoh 1.10.2 sometimes links two fresh routers without routing (bench/link_recovery: 1
+        start in 120 idle, 5 in 60 of the product's configs on a loaded machine; a CI run on
+        2026-12-15); the product repairs that by restarting, and the report records when this
+        test needed it.
         """
         if wait_until(lambda: len(self.got) > 5, timeout):
             return
@@ -121,8 +122,8 @@ def test_reset_cuts_and_the_link_comes_straight_back(routers):
     c = Counter(routers)
     try:
         c.wait_flowing()
-        # A reset within the first second of routing leaves base -> robot silent for good (the
-        # reproduction below); after 3 s of traffic bare routers came back in 20 runs of 20
+        # A reset within the first second of routing leaves base -> robot (or both) silent for good
+        # (the reproduction below); after 3 s of traffic bare routers came back in 20 runs of 20
         # (bench/link_recovery). This test guards the config's reconnection in that regime.
         time.sleep(3.0)
         before = routers.relay.control.status()["accepted"]
