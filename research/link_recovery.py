@@ -98,10 +98,11 @@ class Routers:
         self.robot_zcfg = None          # the robot sessions' [zenoh] section (None: the default)
         self.robot_mode, self.robot_local = "client", None
         self.robot = None
-        if not v.robot_router:
+        if not v.base_connects:     # the base router takes the link, as in the product
             self.base = zenoh.open(self._tune(topology.base_router_config(cfg, self.base_connect,
                                                                           f"127.0.0.1:{link_port}"), v))
             self.relay = RelayThread(("127.0.0.1", link_port), settings, control_api=False)
+        if not v.robot_router:
             self.robot_connect = topology.link_endpoints(self.relay.endpoint, v.bands)
             self.robot_extra = (("transport/unicast/max_links", str(len(v.bands) + 1)), *v.zenoh)
             self.robot_mode = v.robot_mode
@@ -110,9 +111,6 @@ class Routers:
             return
         self.robot_connect = [f"tcp/127.0.0.1:{robot_port}"]
         if not v.base_connects:
-            self.base = zenoh.open(self._tune(topology.base_router_config(cfg, self.base_connect,
-                                                                          f"127.0.0.1:{link_port}"), v))
-            self.relay = RelayThread(("127.0.0.1", link_port), settings, control_api=False)
             self.robot = zenoh.open(self._tune(topology.robot_router_config(cfg, self.robot_connect,
                                                                             self.relay.endpoint), v))
             return
