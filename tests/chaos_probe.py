@@ -31,14 +31,17 @@ def main() -> int:
     p.add_argument("--out")
     a = p.parse_args()
     cfg = load_config(env=None if a.peer else {})   # a peer takes the world's link settings (bands)
-    if a.peer:
-        from services.link.topology import robot_peer_config
+    if a.peer:   # as a robot service is: a peer with its link guard
+        import logging
 
-        cfg = cfg.override({("link", "robot_peers"): a.peers, ("link", "relay_listen"): a.link})
-        conf = robot_peer_config(cfg, "probe")
+        from services.link.topology import service_session
+
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s [probe] %(levelname)s %(message)s")
+        cfg = cfg.override({("zenoh", "mode"): "peer", ("link", "robot_peers"): a.peers, ("link", "relay_listen"): a.link})
+        opened = service_session(cfg, "probe", logging.getLogger("probe"))
     else:
-        conf = zenoh_config(cfg.zenoh, connect=[a.connect])
-    with zenoh.open(conf) as s:
+        opened = zenoh.open(zenoh_config(cfg.zenoh, connect=[a.connect]))
+    with opened as s:
         end = time.time() + a.seconds
         if a.mode == "ping":
             pub = s.declare_publisher(a.key, **qos_kwargs(a.qos))

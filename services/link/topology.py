@@ -24,6 +24,7 @@ This module only builds configurations; the base router is ``airint link router`
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from typing import Sequence
@@ -126,6 +127,26 @@ def robot_peer_config(cfg, name: str, link_to: str | None = None, through_link: 
     # other robot's peers (robot-local addresses among them), and they would dial them.
     conf.insert_json5("scouting/gossip/enabled", "false")
     return _finish(conf, cfg)
+
+
+@contextlib.contextmanager
+def service_session(cfg, name: str, log):
+    """Open robot service ``name``'s session (:func:`service_config`); a peer's also gets its link
+    guard (``services/link/guard.py``). Both are closed on exit."""
+    session = zenoh.open(service_config(cfg, name))
+    guard = None
+    try:
+        if cfg.zenoh.mode == "peer":
+            from services.link.guard import SessionGuard, Thresholds
+            from shared.wire.protocol import Keys
+
+            guard = SessionGuard(session, Keys(cfg.bus.prefix).alive("base", "router"),
+                                 Thresholds.from_lease(cfg.link.lease_ms / 1000.0), log)
+        yield session
+    finally:
+        if guard is not None:
+            guard.close()
+        session.close()
 
 
 def service_config(cfg, name: str) -> zenoh.Config:

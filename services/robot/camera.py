@@ -5,12 +5,11 @@ import time
 
 import cv2
 import numpy as np
-import zenoh
 
 from shared.wire.bus import RateMeter, declare_publisher
 from shared.wire.protocol import Frame, Keys, ProtocolError, decode
 from services.robot.sources import SourceError, frames
-from services.link.topology import service_config
+from services.link.topology import service_session
 from services.runtime import StatusReporter, start_service, stop_event
 
 
@@ -44,7 +43,7 @@ def main(cfg, replay_factory=None) -> int:
     if first is None:
         log.error("source %s gave no frame", cam.source)
         return 2
-    with zenoh.open(service_config(cfg, "camera")) as session:
+    with service_session(cfg, "camera", log) as session:
         publisher = declare_publisher(session, keys.frame(robot), "frame")
         token = session.liveliness().declare_token(keys.alive(robot, "camera"))
         status = StatusReporter(session, keys, robot, "camera", cfg.runtime.status_period_s)

@@ -22,7 +22,7 @@ from shared.detection.model import detect, fold_batchnorm, last_layer, load_chec
 from shared.detection.headsync import HeadRejected, apply_head
 from shared.wire.protocol import Detections, HeadUpdate, Keys, ProtocolError, TrainerStatus, decode
 from services.robot.camera import decode_frame
-from services.link.topology import service_config
+from services.link.topology import service_session
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
 log = logging.getLogger("detector")
@@ -173,7 +173,7 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
         if sample.kind == zenoh.SampleKind.PUT:
             trainer_up.offer(str(sample.key_expr), b"")
 
-    with zenoh.open(service_config(cfg, "detector")) as session:
+    with service_session(cfg, "detector", log) as session:
         subs = [subscribe(session, keys.frame(robot), frames), subscribe(session, keys.head(), heads),
                 subscribe(session, keys.trainer_status(), trainer_status),
                 session.liveliness().declare_subscriber(keys.alive("base", "trainer"), on_token, history=True)]
