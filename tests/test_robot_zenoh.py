@@ -13,7 +13,7 @@ import pytest
 
 from shared.wire.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
-from shared.wire.protocol import (Detections, Feedback, FeedbackAck, FrameScore, Keys, ProtocolError, Scene, SceneAck,
+from shared.wire.protocol import (Detections, Feedback, FeedbackAck, FrameScore, Keys, Scene, SceneAck,
                                   Status, decode)
 from tests.badinput import bad_payloads
 from tests.procs import Service, free_port
