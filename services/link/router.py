@@ -2,9 +2,10 @@
 
 The base services are its clients; the robot's services arrive through the link as zenoh peers,
 each with one TCP connection per priority band. Nothing here watches or repairs the link: the
-peers reconnect on their own (``link.connect_retry_ms``), which is why the robot router and its
-watchdog are gone (docs/link.md, "The alternatives the issue named"). The loop only logs which
-robot peers are linked and with which bands, the evidence a chaos test or an operator reads.
+peers reconnect on their own (``link.connect_retry_ms``; docs/link.md, "Why peers"), each with its
+link guard (``services/link/guard.py``), which looks for this router's liveliness token. The loop
+only logs which robot peers are linked and with which bands, the evidence a chaos test or an
+operator reads.
 """
 from __future__ import annotations
 

@@ -18,7 +18,9 @@ Why no robot router: zenoh 1.10.2's router⇄router sessions came back from link
 stuck in one direction (docs/link.md, "The alternatives the issue named": 12-19 of 20 runs after
 an early reset, whatever the settings); peers of the base router recovered in 60 of 60 runs with
 nothing watching them. The lease is short (``link.lease_ms``) so a dead link is noticed in
-seconds, and each peer retries every ``link.connect_retry_ms``.
+seconds, and each peer retries every ``link.connect_retry_ms``. Each peer's session also runs a
+link guard (``services/link/guard.py``): under heavy loss one band link can die while zenoh keeps
+the transport, and what it carried is lost for good unless the transport is rebuilt whole.
 
 This module only builds configurations; the base router is ``airint link router``.
 """
