@@ -2,6 +2,8 @@
 (``airint train-base --neck fpn``: cached frozen maps, resumable)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -52,6 +54,23 @@ def test_fpn_detector_detects_keeps_aspect_and_round_trips(tmp_path):
     ident = model_id(again)
     assert fold_batchnorm(again) > 0 and model_id(again) == ident  # the robot's folded copy keeps the id
     assert last_layer(again).class_names == ["a", "b"]
+
+
+def test_the_channels_last_pass_gives_the_maps_of_the_plain_layout():
+    """The backbone runs channels-last for speed (FPNBackbone.forward); base training caches the
+    taps in the plain layout, so both must give the same maps to float rounding, semantic map too."""
+    torch.manual_seed(0)
+    model = build_detector(["a"], 1, dataclasses.replace(FPN, semantic=1), backbone_weights=None).eval()
+    x = torch.rand(1, 3, 128, 160)
+    with torch.no_grad():
+        fast = model.backbone(x)
+        taps = model.backbone.taps(x)  # contiguous input: the plain layout all the way
+        plain = model.backbone.fpn(taps)
+        plain["semantic"] = model.backbone.features[-1](taps["2"])
+    assert fast["0"].is_contiguous(memory_format=torch.channels_last) and taps["0"].is_contiguous()
+    assert list(fast) == list(plain)
+    for k in plain:
+        assert torch.allclose(fast[k], plain[k], rtol=1e-4, atol=1e-5), k
 
 
 def test_the_eval_cache_gives_the_boxes_the_model_gives(tmp_path):
@@ -108,8 +127,6 @@ def test_a_torn_or_foreign_checkpoint_is_refused_clearly(tmp_path):
     (dict(neck="bifpn"), "neck must be"),
 ])
 def test_bad_fpn_configs_are_refused(change, message):
-    import dataclasses
-
     with pytest.raises(ValueError, match=message):
         build_detector(["a"], 1, dataclasses.replace(FPN, **change), backbone_weights=None)
 
@@ -304,7 +321,5 @@ def test_semantic_features_reach_the_cache_the_imprint_and_the_robot(tmp_path):
      "semantic features need neck 'fpn'"),
 ])
 def test_bad_semantic_configs_are_refused(change, message):
-    import dataclasses
-
     with pytest.raises(ValueError, match=message):
         build_detector(["a"], 1, dataclasses.replace(FPN, **{"semantic": 2, **change}), backbone_weights=None)

@@ -193,7 +193,10 @@ class FPNBackbone(nn.Module):
         return self._taps(self.features, x)
 
     def forward(self, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
-        taps = self.taps(x)
+        # channels-last: oneDNN's depthwise and 1x1 convs run ~1.6x faster on the CPU in that layout
+        # (the whole frozen pass and the pyramid; `make bench`); the numbers are the same to float
+        # rounding, and every later layer follows the layout by itself
+        taps = self.taps(x.contiguous(memory_format=torch.channels_last))
         out = self.fpn(taps)
         if self.semantic:  # ImageNet's own last layer on the stride-32 map: what its classes were read from
             out[SEMANTIC] = self.features[len(self.features) - 1](taps[FPN_TAPS[max(FPN_TAPS)]])
