@@ -47,9 +47,10 @@ from torchvision.models.detection import FasterRCNN
 from torchvision.models.detection.faster_rcnn import TwoMLPHead
 from torchvision.models.detection.rpn import AnchorGenerator, RegionProposalNetwork
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
-from torchvision.ops import MultiScaleRoIAlign, roi_align
+from torchvision.ops import MultiScaleRoIAlign
 from torchvision.ops.feature_pyramid_network import FeaturePyramidNetwork, LastLevelMaxPool
 
+from shared.detection.roialign import PyramidRoIAlign, fast_roi_align
 from shared.vision.weights import load_imagenet_features
 
 CHECKPOINT_FORMAT = 1
@@ -230,7 +231,7 @@ class SemanticRoIPool(nn.Module):
 
     def forward(self, features, proposals, image_shapes):
         pooled = self.levels(features, proposals, image_shapes)
-        sem = roi_align(features[SEMANTIC], proposals, self.size, 1.0 / self.stride, sampling_ratio=2, aligned=True)
+        sem = fast_roi_align(features[SEMANTIC], proposals, self.size, 1.0 / self.stride, sampling_ratio=2, aligned=True)
         return pooled, sem.mean((2, 3))
 
 
@@ -498,8 +499,8 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     backbone = FPNBackbone(features, cfg.fpn_channels, semantic=bool(cfg.semantic))
     anchors = AnchorGenerator(sizes=tuple((s,) for s in cfg.anchor_sizes),
                               aspect_ratios=(tuple(cfg.aspect_ratios),) * levels)
-    roi_pool = MultiScaleRoIAlign(featmap_names=list(FPN_TAPS.values()), output_size=cfg.roi_output_size,
-                                  sampling_ratio=2)
+    roi_pool = PyramidRoIAlign(featmap_names=list(FPN_TAPS.values()), output_size=cfg.roi_output_size,
+                               sampling_ratio=2)  # torchvision's pooler, its op 3x faster (roialign.py)
     rep = cfg.representation_size
     head_cls = SemanticBoxHead if cfg.semantic else TwoMLPHead
     box_head = head_cls(cfg.fpn_channels * cfg.roi_output_size ** 2, rep)
