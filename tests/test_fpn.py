@@ -227,7 +227,7 @@ def test_committed_default_model_is_the_semantic_pyramid_its_card_describes():
 
     assert base_checkpoint() == ckpt
     model = load_checkpoint(ckpt)
-    assert model.config.neck == "fpn" and model.config.semantic == 3 and f"`{model_id(model)}`" in card
+    assert model.config.neck == "fpn" and model.config.semantic == 1 and f"`{model_id(model)}`" in card
     assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
     ap50 = float(re.search(r"mean \*\*\d+\.\d / (\d+\.\d)\*\*", card).group(1))
     assert ap50 >= 45.0  # the frozen-backbone probe's 45.3, within its rounding

@@ -109,7 +109,7 @@ def train(args) -> dict:
     if not train_imgs:
         raise SystemExit(f"no training photos in {dataset} ({args.train_splits}) with --other-images {args.other_images}")
     if args.semantic is None:  # on by default where it can be: the pyramid route
-        args.semantic = 3 if args.neck == "fpn" else 0
+        args.semantic = 1 if args.neck == "fpn" else 0
     if not 0 <= args.semantic <= MAX_SEMANTIC:  # refused now, not after the training it would follow
         raise SystemExit(f"--semantic must be 0 (off) or a RoIAlign size 1..{MAX_SEMANTIC}, got {args.semantic}")
     if args.neck == "fpn":

@@ -513,7 +513,7 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     return model
 
 
-def add_semantic(model: FasterRCNN, size: int = 3) -> FasterRCNN:
+def add_semantic(model: FasterRCNN, size: int = 1) -> FasterRCNN:
     """A pyramid model whose last layer also sees each RoI's ImageNet feature (``DetectorConfig.semantic``).
 
     Everything trained is kept; the last layer gets zero weights on the new part, so the base
