@@ -53,7 +53,7 @@ def train_base(p: argparse.ArgumentParser) -> None:
                    help="--neck fpn: the last layer also sees each RoI's ImageNet 1280-d feature (RoIAlign SIZE x SIZE "
                         "of the frozen stride-32 map, averaged), added after training with zero weights for the "
                         "base classes; what new classes are learnt from (docs/detector.md). Default 1 with --neck fpn (as good as 3 "
-                        "and 6x cheaper on the robot); 0 = off")
+                        "and cheaper on the robot: bench/detector_speed/); 0 = off")
     p.add_argument("--checkpoint-every", type=int, default=100,
                    help="--neck fpn: save the run's state every this many iterations (OUT.resume)")
     p.add_argument("--resume", action="store_true",

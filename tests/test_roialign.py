@@ -55,7 +55,7 @@ def test_the_pyramid_pooler_equals_torchvision_and_keeps_its_gradient():
     it is torchvision's op, so the FPN still learns through it."""
     torch.manual_seed(2)
     feats = OrderedDict((str(i), torch.randn(1, 8, 64 // 2 ** i, 80 // 2 ** i)) for i in range(3))
-    boxes = [_rois(1, 64, 80, 1 / 4, r=120)[:, 1:].clamp(0, 300).sort(1).values[:, [0, 1, 2, 3]]]
+    boxes = [_rois(1, 64, 80, 1 / 4, r=120)[:, 1:].clamp(0, 300).sort(1).values]
     boxes[0][:, 2:] = torch.maximum(boxes[0][:, 2:], boxes[0][:, :2] + 1)
     shapes = [(256, 320)]
     ours = PyramidRoIAlign(list(feats), 7, 2)

@@ -195,7 +195,7 @@ class FPNBackbone(nn.Module):
 
     def forward(self, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
         # channels-last: oneDNN's depthwise and 1x1 convs run ~1.6x faster on the CPU in that layout
-        # (the whole frozen pass and the pyramid; `make bench`); the numbers are the same to float
+        # (blocks 0-17 at 448 px; bench/detector_speed/); the numbers are the same to float
         # rounding, and every later layer follows the layout by itself
         taps = self.taps(x.contiguous(memory_format=torch.channels_last))
         out = self.fpn(taps)

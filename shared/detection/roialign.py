@@ -14,6 +14,7 @@ op, whose results these equal.
 """
 from __future__ import annotations
 
+import functools
 import warnings
 
 import torch
@@ -42,6 +43,17 @@ def _axis(start: Tensor, size: Tensor, bins: int, k: int, limit: int):
     y = torch.where(top, low.to(y.dtype), y)
     frac = y - low
     return low, high, 1.0 - frac, frac, valid
+
+
+@functools.lru_cache(maxsize=16)
+def _index_maps(ph: int, pw: int, k: int) -> tuple[Tensor, Tensor]:
+    """For each of a RoI's ph*pw*k*k*4 matrix entries (bin-major; then sample y, sample x, corner y,
+    corner x), its column in the row part and in the column part: fixed by the output size and k."""
+    per_bin = k * k * 4
+    g = torch.arange(ph * pw * per_bin)
+    q, e = g // per_bin, g % per_bin                         # output bin, entry in it
+    ky, kx, cy, cx = e // (k * 4), (e // 4) % k, (e // 2) % 2, e % 2
+    return (q // pw) * (k * 2) + ky * 2 + cy, (q % pw) * (k * 2) + kx * 2 + cx
 
 
 def roi_align_sparse(x: Tensor, rois: Tensor, output_size: tuple[int, int], spatial_scale: float,
@@ -73,11 +85,7 @@ def roi_align_sparse(x: Tensor, rois: Tensor, output_size: tuple[int, int], spat
     xcol = torch.stack([xlo, xhi], -1).reshape(r, -1)
     wx = (torch.stack([wxlo, wxhi], -1) * vx[..., None]).reshape(r, -1)
     per_bin = k * k * 4
-    g = torch.arange(ph * pw * per_bin)
-    q, e = g // per_bin, g % per_bin                         # output bin, entry in it
-    ky, kx, cy, cx = e // (k * 4), (e // 4) % k, (e // 2) % 2, e % 2
-    ay = (q // pw) * (k * 2) + ky * 2 + cy
-    ax = (q % pw) * (k * 2) + kx * 2 + cx
+    ay, ax = _index_maps(ph, pw, k)
     col = ycol.index_select(1, ay) + xcol.index_select(1, ax)
     val = wy.index_select(1, ay) * wx.index_select(1, ax)
     rows = r * ph * pw
