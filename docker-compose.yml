@@ -1,11 +1,13 @@
 # AirInteraction in containers: the same processes as `make run`, one service each.
 #
 #   docker compose up                     # one robot, the base station, the UI at http://127.0.0.1:8000
-#   docker compose --profile robot2 up    # ... and a second robot with its own router and link
+#   docker compose --profile robot2 up    # ... and a second robot with its own link
 #   docker compose exec link airint link set --down      # inject link faults (docs/link.md)
 #
 # Two networks: `robot` (internal: no way out but the link) and `base`. The link emulator is the
-# only service on both, so robot and base services reach each other only through it.
+# only service on both, so robot and base services reach each other only through it. The robot
+# services are zenoh peers (docs/link.md): each listens at its --peers entry, links to the ones
+# before it and, through the link, to the base router.
 # tests/test_compose.py checks this file against the native topology (no Docker engine needed).
 
 x-airint: &airint
@@ -34,19 +36,11 @@ x-base-volumes: &base-volumes
 
 services:
   # ---------------------------------------------------------------- robot 1
-  robot-router:
-    <<: [*airint, *robot-volumes]
-    command: ["airint", "link", "router", "--side", "robot", "--listen", "tcp/0.0.0.0:7447", "--link", "link:7448"]
-    networks: [robot]
-    healthcheck:
-      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
-      interval: 10s
-      timeout: 5s
-      retries: 3
-
   camera:
     <<: *airint
-    command: ["airint", "robot", "camera", "--robot-id", "robot1", "--connect", "tcp/robot-router:7447", "--source", "replay"]
+    command: ["airint", "robot", "camera", "--robot-id", "robot1", "--mode", "peer", "--link", "link:7448",
+              "--peers", "camera=tcp/camera:7451", "filter=tcp/filter:7452", "detector=tcp/detector:7453",
+              "--source", "replay"]
     volumes:
       - robot-state:/state
       - model-cache:/cache
@@ -56,31 +50,30 @@ services:
       AIRINT_CONFIG: /config/airint.toml
       AIRINT_DATASET: /data/aquarium
     networks: [robot]
-    depends_on: [robot-router]
     healthcheck:
-      test: ["CMD", "airint", "health", "camera", "--robot-id", "robot1", "--connect", "tcp/robot-router:7447"]
+      test: ["CMD", "airint", "health", "camera", "--robot-id", "robot1", "--connect", "tcp/camera:7451"]
       interval: 30s
       timeout: 20s
       retries: 3
 
   filter:
     <<: [*airint, *robot-volumes]
-    command: ["airint", "robot", "filter", "--robot-id", "robot1", "--connect", "tcp/robot-router:7447"]
+    command: ["airint", "robot", "filter", "--robot-id", "robot1", "--mode", "peer", "--link", "link:7448",
+              "--peers", "camera=tcp/camera:7451", "filter=tcp/filter:7452", "detector=tcp/detector:7453"]
     networks: [robot]
-    depends_on: [robot-router]
     healthcheck:
-      test: ["CMD", "airint", "health", "filter", "--robot-id", "robot1", "--connect", "tcp/robot-router:7447"]
+      test: ["CMD", "airint", "health", "filter", "--robot-id", "robot1", "--connect", "tcp/filter:7452"]
       interval: 30s
       timeout: 20s
       retries: 3
 
   detector:
     <<: [*airint, *robot-volumes]
-    command: ["airint", "robot", "detector", "--robot-id", "robot1", "--connect", "tcp/robot-router:7447"]
+    command: ["airint", "robot", "detector", "--robot-id", "robot1", "--mode", "peer", "--link", "link:7448",
+              "--peers", "camera=tcp/camera:7451", "filter=tcp/filter:7452", "detector=tcp/detector:7453"]
     networks: [robot]
-    depends_on: [robot-router]
     healthcheck:
-      test: ["CMD", "airint", "health", "detector", "--robot-id", "robot1", "--connect", "tcp/robot-router:7447"]
+      test: ["CMD", "airint", "health", "detector", "--robot-id", "robot1", "--connect", "tcp/detector:7453"]
       interval: 30s
       timeout: 20s
       retries: 3
@@ -102,7 +95,7 @@ services:
   # ---------------------------------------------------------------- base station
   base-router:
     <<: [*airint, *base-volumes]
-    command: ["airint", "link", "router", "--side", "base", "--listen", "tcp/0.0.0.0:7449", "--link", "0.0.0.0:7450"]
+    command: ["airint", "link", "router", "--listen", "tcp/0.0.0.0:7449", "--link", "0.0.0.0:7450"]
     networks: [base]
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7449), 2)"]
@@ -147,21 +140,12 @@ services:
       retries: 3
 
   # ---------------------------------------------------------------- robot 2 (profile robot2)
-  robot2-router:
-    <<: [*airint, *robot2-volumes]
-    profiles: [robot2]
-    command: ["airint", "link", "router", "--side", "robot", "--listen", "tcp/0.0.0.0:7447", "--link", "link2:7448"]
-    networks: [robot2]
-    healthcheck:
-      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
-      interval: 10s
-      timeout: 5s
-      retries: 3
-
   camera2:
     <<: *airint
     profiles: [robot2]
-    command: ["airint", "robot", "camera", "--robot-id", "robot2", "--connect", "tcp/robot2-router:7447", "--source", "replay", "--seed", "1"]
+    command: ["airint", "robot", "camera", "--robot-id", "robot2", "--mode", "peer", "--link", "link2:7448",
+              "--peers", "camera=tcp/camera2:7451", "filter=tcp/filter2:7452", "detector=tcp/detector2:7453",
+              "--source", "replay", "--seed", "1"]
     volumes:
       - robot2-state:/state
       - model-cache:/cache
@@ -171,9 +155,8 @@ services:
       AIRINT_CONFIG: /config/airint.toml
       AIRINT_DATASET: /data/aquarium
     networks: [robot2]
-    depends_on: [robot2-router]
     healthcheck:
-      test: ["CMD", "airint", "health", "camera", "--robot-id", "robot2", "--connect", "tcp/robot2-router:7447"]
+      test: ["CMD", "airint", "health", "camera", "--robot-id", "robot2", "--connect", "tcp/camera2:7451"]
       interval: 30s
       timeout: 20s
       retries: 3
@@ -181,11 +164,11 @@ services:
   filter2:
     <<: [*airint, *robot2-volumes]
     profiles: [robot2]
-    command: ["airint", "robot", "filter", "--robot-id", "robot2", "--connect", "tcp/robot2-router:7447"]
+    command: ["airint", "robot", "filter", "--robot-id", "robot2", "--mode", "peer", "--link", "link2:7448",
+              "--peers", "camera=tcp/camera2:7451", "filter=tcp/filter2:7452", "detector=tcp/detector2:7453"]
     networks: [robot2]
-    depends_on: [robot2-router]
     healthcheck:
-      test: ["CMD", "airint", "health", "filter", "--robot-id", "robot2", "--connect", "tcp/robot2-router:7447"]
+      test: ["CMD", "airint", "health", "filter", "--robot-id", "robot2", "--connect", "tcp/filter2:7452"]
       interval: 30s
       timeout: 20s
       retries: 3
@@ -193,11 +176,11 @@ services:
   detector2:
     <<: [*airint, *robot2-volumes]
     profiles: [robot2]
-    command: ["airint", "robot", "detector", "--robot-id", "robot2", "--connect", "tcp/robot2-router:7447"]
+    command: ["airint", "robot", "detector", "--robot-id", "robot2", "--mode", "peer", "--link", "link2:7448",
+              "--peers", "camera=tcp/camera2:7451", "filter=tcp/filter2:7452", "detector=tcp/detector2:7453"]
     networks: [robot2]
-    depends_on: [robot2-router]
     healthcheck:
-      test: ["CMD", "airint", "health", "detector", "--robot-id", "robot2", "--connect", "tcp/robot2-router:7447"]
+      test: ["CMD", "airint", "health", "detector", "--robot-id", "robot2", "--connect", "tcp/detector2:7453"]
       interval: 30s
       timeout: 20s
       retries: 3

@@ -172,7 +172,7 @@ def bench_mission(cfg, max_frames: int = 0) -> dict:
 
 def bench_link(cfg, quick: bool = False) -> dict:
     """What crosses the radio link, by key expression, on a short real mission (clean link): the
-    services as processes, the link relay between the routers, the simulated operator, as
+    services as processes, the link relay between the robot peers and the base router, the simulated operator, as
     ``airint eval mission --quick`` runs them (``eval/mission/runner.py``), without the AP part.
     Returns the link's bytes per key, the scenes' JPEG bytes and their ratio (budget ≤ 1.3)."""
     import tempfile

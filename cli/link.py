@@ -1,4 +1,4 @@
-"""``airint link …``: the link emulator, the two routers of the topology, and the control client."""
+"""``airint link …``: the link emulator, the base router of the topology, and the control client."""
 from __future__ import annotations
 
 import argparse
@@ -42,11 +42,9 @@ def _tun_args(p):
 
 
 def _router_args(p):
-    p.add_argument("--side", choices=["robot", "base"], required=True, help="which router of the topology this is")
-    p.add_argument("--listen", nargs="+", metavar="ENDPOINT", help="endpoints for this side's services")
-    p.add_argument("--link", metavar="HOST:PORT",
-                   help="robot: where the link starts (config link.relay_listen); base: where it arrives "
-                        "(config link.base_link_listen)")
+    p.add_argument("--listen", nargs="+", metavar="ENDPOINT",
+                   help="endpoints for the base services (config link.base_router_listen)")
+    p.add_argument("--link", metavar="HOST:PORT", help="where the link arrives (config link.base_link_listen)")
 
 
 def _set_args(p):
@@ -73,19 +71,18 @@ def commands(Command) -> tuple:
     """The ``airint link`` entries of :data:`cli.main.COMMANDS` (``Command`` is its record type)."""
     mod = importlib.import_module
     return (
-        Command(("link", "relay"), "TCP relay between the routers that impairs (no root needed)",
-                "Accept the robot router's connections on --listen, forward each to --upstream (the base router's "
+        Command(("link", "relay"), "TCP relay between the robot and the base router that impairs (no root needed)",
+                "Accept the robot peers' connections on --listen, forward each to --upstream (the base router's "
                 "link endpoint) through the impairments; control API on --control.", _relay_args,
                 lambda a, cfg: mod("services.link.relay").main(cfg, a.schedule)),
         Command(("link", "tun"), "TUN forwarder between two network namespaces that impairs packets (root)",
                 "Forward IP packets between the TUN devices of two network namespaces (made by `--setup` or by the "
                 "chaos tests), dropping and delaying them.", _tun_args,
                 lambda a, cfg: mod("services.link.tun").main(cfg, a.robot_ns, a.base_ns, setup=a.setup)),
-        Command(("link", "router"), "the robot router or the base router of the two-router topology",
-                "robot: listens for robot services (zenoh.router_listen), connects to the base through the link, "
-                "one TCP connection per priority band. base: listens for base services (link.base_router_listen) "
-                "and for the link (link.base_link_listen).", _router_args,
-                lambda a, cfg: mod("services.link.router").main(cfg, a.side, a.listen, a.link)),
+        Command(("link", "router"), "the base router: base services and, through the link, the robot's peers",
+                "Listens for the base services (link.base_router_listen) and for the link (link.base_link_listen), "
+                "where every robot service arrives as a zenoh peer with one TCP connection per priority band.",
+                _router_args, lambda a, cfg: mod("services.link.router").main(cfg, a.listen, a.link)),
         Command(("link", "set"), "change the link now: --down, --up, --loss, --delay-ms, --rate-kbit, --reset",
                 "Change only the settings given, e.g. `airint link set --loss 30 --delay-ms 100 --rate-kbit 1000`, "
                 "`airint link set --down`, `airint link set --reset`.", _set_args, _control_command("set")),

@@ -27,6 +27,15 @@ def _bus_flags(p: argparse.ArgumentParser, robot: bool = True) -> None:
     p.add_argument("--prefix", dest="bus.prefix", help="key expression prefix (config bus.prefix)")
     p.add_argument("--connect", dest="zenoh.connect", nargs="+", metavar="ENDPOINT",
                    help="zenoh endpoints to connect to, e.g. tcp/127.0.0.1:7447 (config zenoh.connect)")
+    if robot:
+        p.add_argument("--mode", dest="zenoh.mode", choices=["client", "peer"],
+                       help="client of --connect (one router), or peer: linked to the other robot services "
+                            "(--peers) and through the link (--link) to the base router (config zenoh.mode)")
+        p.add_argument("--peers", dest="link.robot_peers", nargs="+", metavar="NAME=ENDPOINT",
+                       help="peer mode: where each robot service listens, e.g. camera=tcp/127.0.0.1:7451 "
+                            "(config link.robot_peers)")
+        p.add_argument("--link", dest="link.relay_listen", metavar="HOST:PORT",
+                       help="peer mode: the link's robot end, towards the base router (config link.relay_listen)")
     p.add_argument("--state-dir", dest="runtime.state_dir", help="durable state directory (config runtime.state_dir)")
     p.add_argument("--threads", dest="runtime.torch_threads", type=int, help="torch threads (config runtime.torch_threads)")
 
@@ -166,7 +175,7 @@ GROUPS = {
     ("link",): ("the robot<->base link: emulator, routers, run-time control", "COMMAND"),
 }
 GROUP_DESCRIPTIONS = {
-    ("link",): "Emulate the radio link between the robot router and the base router (blackhole, reset, loss, "
+    ("link",): "Emulate the radio link between the robot peers and the base router (blackhole, reset, loss, "
                "delay, jitter, rate, schedules); see docs/link.md.",
 }
 

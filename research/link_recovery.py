@@ -1,14 +1,14 @@
 """Research probe: how often two bare zenoh routers route again after a link fault, by topology.
 
-Not part of the product (docs/link.md, "Why the watchdog": the rates behind it). Each run builds
-the product's two routers *without* the robot router's watchdog (``Routers``:
-``services.link.topology``'s exact router configs, or one variant of them, in this process,
-joined by the TCP relay on loopback), waits until a counter published on the robot side every
+Not part of the product (docs/link.md, "Why peers": the rates behind the product's topology). Each
+run builds two routers with no watchdog (``Routers``: the base router of ``services.link.topology``
+and the robot router the product ran until 2026-12-18, :func:`robot_router_config`, or one variant
+of them, in this process, joined by the TCP relay on loopback), waits until a counter published on the robot side every
 50 ms (control QoS) reaches a subscriber on the base side and one published on the base side
 reaches the robot side, lets them flow ``--warmup`` seconds, applies one fault and measures when
 each counter arrives again after the link's return. A run in which either direction stays silent
-for ``--give-up`` seconds after the return counts as *stuck*: the state the watchdog exists to
-repair.
+for ``--give-up`` seconds after the return counts as *stuck*: the state the former robot router's
+watchdog existed to repair. ``peers-of-base`` is the topology the product runs now.
 
 Faults (the chaos suite's profiles): ``blackout`` (the link down for 6 s, longer than the 3-s lease),
 ``flapping`` (2 s down / 2 s up, 5 times; measured from the last return), ``reset`` (every TCP
@@ -16,7 +16,7 @@ connection cut at once).
 Topologies (``VARIANTS``; all but the two ``-of-base`` ones keep a robot router, so robot-local
 traffic has a path while the link is down, which ``local_in_outage`` counts during a blackout):
 
-- ``bands``: the product's configs, one link per priority band, the robot router connects;
+- ``bands``: the former product's configs, one link per priority band, the robot router connects;
 - ``one-link``: one TCP link for every priority;
 - ``base-connects``: the other side dials: the robot router listens for the link, the base router
   connects through it (bands);
@@ -76,6 +76,17 @@ VARIANTS = {
 }
 
 
+def robot_router_config(cfg, listen, link_to: str):
+    """The robot router the product ran until the peers replaced it (the topology the stuck states
+    were seen in): robot services connect to ``listen``; it dials the link, one endpoint per band."""
+    from services.link import topology
+    from shared.wire.bus import zenoh_config
+
+    connect = topology.link_endpoints(link_to, cfg.link.priority_bands, cfg.link.tls)
+    conf = zenoh_config(topology._link_zenoh(cfg), mode="router", connect=connect, listen=list(listen))
+    return topology._finish(conf, cfg)
+
+
 class Routers:
     """The two sides of one variant joined by the TCP relay, in this process (sessions, not processes).
 
@@ -111,12 +122,12 @@ class Routers:
             return
         self.robot_connect = [f"tcp/127.0.0.1:{robot_port}"]
         if not v.base_connects:
-            self.robot = zenoh.open(self._tune(topology.robot_router_config(cfg, self.robot_connect,
+            self.robot = zenoh.open(self._tune(robot_router_config(cfg, self.robot_connect,
                                                                             self.relay.endpoint), v))
             return
         # The same two product configs with the dialling turned round: the robot router also
         # listens at the link port, the base router connects to it through the relay.
-        robot = topology.robot_router_config(cfg, self.robot_connect, "127.0.0.1:1")
+        robot = robot_router_config(cfg, self.robot_connect, "127.0.0.1:1")
         robot.insert_json5("connect/endpoints", "[]")
         robot.insert_json5("listen/endpoints", json.dumps(self.robot_connect + [f"tcp/127.0.0.1:{link_port}"]))
         self.robot = zenoh.open(self._tune(robot, v))

@@ -30,9 +30,10 @@ def cli_command(config_path: str | os.PathLike | None, *args: str) -> list[str]:
 def service_commands(config_path: str | None, cfg=None) -> list[tuple[str, list[str]]]:
     """(name, argv) of every local service, in start order.
 
-    With ``cfg`` and ``link.enabled`` (docs/link.md): a robot router, the link emulator and a base
-    router; robot services use the robot router (``zenoh.connect``), base services the base router.
-    Without ``cfg``: one router for everything.
+    With ``cfg`` and ``link.enabled`` (docs/link.md): the base router, the link emulator and the
+    robot services as zenoh peers (``--mode peer``: linked to each other on the robot and through
+    the link to the base router); base services use the base router. Without ``cfg``: one router
+    for everything.
     """
     base = cli_command(config_path)
     if cfg is None or not cfg.link.enabled:
@@ -47,18 +48,18 @@ def service_commands(config_path: str | None, cfg=None) -> list[tuple[str, list[
         ]
     link = base + ["link"]      # the parser imports nothing heavy: a router or the relay starts light
     to_base = ["--connect", cfg.link.base_router_listen]
+    peer = ["--mode", "peer"]
     # the page's link panel drives this relay unless the config names its own link controls
     link_panel = [] if cfg.ui.link_controls else ["--link-control", cfg.link.control]
     return [
-        ("base-router", link + ["router", "--side", "base"]),
+        ("base-router", link + ["router"]),
         ("link", link + ["relay"]),
-        ("robot-router", link + ["router", "--side", "robot"]),
-        ("camera", base + ["robot", "camera"]),
-        ("filter", base + ["robot", "filter"]),
+        ("camera", base + ["robot", "camera"] + peer),
+        ("filter", base + ["robot", "filter"] + peer),
         ("inbox", base + ["base", "inbox"] + to_base),
         ("ui", base + ["ui"] + to_base + link_panel),
         ("trainer", base + ["base", "trainer"] + to_base),
-        ("detector", base + ["robot", "detector"]),
+        ("detector", base + ["robot", "detector"] + peer),
     ]
 
 
@@ -171,7 +172,7 @@ def main(cfg, config_path: str | None = None, fresh: bool = False, duration: flo
     children = Supervisor(logs, echo=True)
     for name, argv in service_commands(config_path, cfg):
         children.start(name, argv)
-        if name in ("router", "robot-router"):
+        if name in ("router", "base-router"):
             time.sleep(0.5)  # clients retry anyway; this just keeps the first log lines tidy
     ui = cfg.ui
     print(f"airint run: {len(children.procs)} processes up; logs in {logs}/; Ctrl-C stops everything", flush=True)

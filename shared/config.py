@@ -175,13 +175,13 @@ class LinkSection:
     base_router_listen: str
     base_link_listen: str
     relay_listen: str
+    robot_peers: list[str]
     control: str
     priority_bands: list[str]
     lease_ms: int
     keep_alive: int
     block_close_ms: int
     connect_retry_ms: int
-    fresh_answer_ms: int
     seed: int
     loss_pct: float
     delay_ms: float

@@ -3,12 +3,13 @@
 :class:`World` (root): two network namespaces joined only by the TUN forwarder, which drops and
 delays real IP packets::
 
-  netns robot (10.77.0.1)                               netns base (10.77.0.2)
-  camera, filter ─▶ robot router 127.0.0.1:7447 ══ TUN forwarder ══ base router 10.77.0.2:7450
-                     (one TCP connection per priority band)          127.0.0.1:7449 ◀─ inbox, UI
+  netns robot (10.77.0.1)                                  netns base (10.77.0.2)
+  camera ◀─▶ filter ◀─▶ detector   ══ TUN forwarder ══▶  base router 10.77.0.2:7450
+  (zenoh peers, 127.0.0.1:7451-3;  each peer: one TCP     127.0.0.1:7449 ◀─ inbox, UI, trainer
+   the product's topology)         connection per band
 
-:class:`RelayWorld` (no root needed): the same processes on loopback, the routers joined by the
-TCP relay (``services/link/relay.py``). It cannot drop packets (loss becomes a retransmission
+:class:`RelayWorld` (no root needed): the same processes on loopback, the robot peers and the base
+router joined by the TCP relay (``services/link/relay.py``). It cannot drop packets (loss becomes a retransmission
 stall, as TCP makes of it) but blacks out, resets, delays and limits the rate the same way, so
 the recovery guarantees are checked without root too.
 
@@ -37,7 +38,7 @@ from tests.chaos_helpers import RelayThread
 from tests.procs import REPO, Service, free_port, merge_report
 
 ROBOT = "chaosbot"
-ROBOT_ROUTER = "tcp/127.0.0.1:7447"     # inside the robot netns
+ROBOT_PEERS = ("camera=tcp/127.0.0.1:7451", "filter=tcp/127.0.0.1:7452", "detector=tcp/127.0.0.1:7453")  # robot netns
 BASE_ROUTER = "tcp/127.0.0.1:7449"      # inside the base netns
 LINK = f"{BASE_IP}:7450"
 UI_PORT = 8000                          # inside the base netns
@@ -75,7 +76,7 @@ class NsProcess(Service):
 
 class World:
     kind = "tun"
-    robot_router, base_router, ui_port = ROBOT_ROUTER, BASE_ROUTER, UI_PORT   # inside the namespaces
+    robot_peers, base_router, ui_port = ROBOT_PEERS, BASE_ROUTER, UI_PORT   # inside the namespaces
 
     def __init__(self, tmp: Path, settings: LinkSettings | None = None, seed: int = 0,
                  bands: tuple[str, ...] | None = None, outbox: dict | None = None):
@@ -83,7 +84,7 @@ class World:
         self.pair = NetnsPair()
         self.control = self.fwd = self.server = None
         try:
-            # The robot router's reconnect SYNs at most ~1 s apart after any outage (docs/link.md):
+            # The robot peers' reconnect SYNs at most ~1 s apart after any outage (docs/link.md):
             # an attempt gives up after ((2 << 3) - 1) x 1 s = 15 s, all its SYNs 1 s apart (linear
             # timeouts, kernel >= 6.7), then zenoh retries anew 0.5 s later.
             for setting in ("net.ipv4.tcp_syn_retries=3", "net.ipv4.tcp_syn_linear_timeouts=16"):
@@ -92,7 +93,7 @@ class World:
             self.fwd = TunForwarder(self.control, self.pair.robot, self.pair.base)
             self.control_addr = f"127.0.0.1:{free_port()}"
             self.server = serve_control(self.control, "127.0.0.1", int(self.control_addr.split(":")[1]))
-            self._routers(LINK, LINK)
+            self._base_router(LINK, LINK)
         except BaseException:
             self.close()
             raise
@@ -112,14 +113,20 @@ class World:
         for k, v in (outbox or {}).items():
             self.env[f"AIRINT__OUTBOX__{k.upper()}"] = str(v)
 
-    def _routers(self, base_link: str, robot_link: str) -> None:
-        """The base router (listening for the link on ``base_link``) and the robot router (its link
-        to ``robot_link``); returns once the robot router has seen the base."""
-        self.start("base-router", "base", "cli",
-                   ["link", "router", "--side", "base", "--listen", self.base_router, "--link", base_link])
-        self.start("robot-router", "robot", "cli",
-                   ["link", "router", "--side", "robot", "--listen", self.robot_router, "--link", robot_link])
-        assert self.procs["robot-router"].wait_for_output("link up", 30), self.procs["robot-router"].output
+    def _base_router(self, base_link: str, robot_link: str) -> None:
+        """The base router, listening for the link on ``base_link``; the robot peers will reach it
+        through ``robot_link``."""
+        self.robot_link = robot_link
+        self.start("base-router", "base", "cli", ["link", "router", "--listen", self.base_router, "--link", base_link])
+        assert self.procs["base-router"].wait_for_output("base router", 30), self.procs["base-router"].output
+
+    def robot_bus(self) -> list[str]:
+        """A robot service's flags: a zenoh peer of the others, through the link to the base router."""
+        return ["--robot-id", ROBOT, "--mode", "peer", "--link", self.robot_link, "--peers", *self.robot_peers]
+
+    def probe_peer(self) -> list[str]:
+        """``tests.chaos_probe``'s flags for a robot-side probe: a peer of the robot services, as they are."""
+        return ["--peer", "--link", self.robot_link, "--peers", *self.robot_peers]
 
     # -- processes
     def _process(self, name: str, side: str, module: str, args: list[str], env: dict) -> Service:
@@ -136,14 +143,14 @@ class World:
 
     def start_filter(self, **env) -> NsProcess:
         p = self.start("filter", "robot", "cli",
-                       ["robot", "filter", "--robot-id", ROBOT, "--connect", self.robot_router, "--state-dir", str(self.state),
+                       ["robot", "filter", *self.robot_bus(), "--state-dir", str(self.state),
                         "--threshold-mode", "fixed", "--threshold", "0.0"], env)
         assert p.wait_for_output("scoring frames", 120), p.output
         return p
 
     def start_camera(self, frames: Path, fps: float, loop: bool = False) -> NsProcess:
         return self.start("camera", "robot", "cli",
-                          ["robot", "camera", "--robot-id", ROBOT, "--connect", self.robot_router, "--source", str(frames),
+                          ["robot", "camera", *self.robot_bus(), "--source", str(frames),
                            "--fps", str(fps), "--loop" if loop else "--no-loop"])
 
     def start_inbox(self) -> NsProcess:
@@ -251,14 +258,14 @@ class World:
 
 
 class RelayWorld(World):
-    """:class:`World`'s processes on loopback, the routers joined by the TCP relay (no root)."""
+    """:class:`World`'s processes on loopback, the robot peers and the base router joined by the TCP relay (no root)."""
 
     kind = "relay"
 
     def __init__(self, tmp: Path, settings: LinkSettings | None = None, seed: int = 0,
                  bands: tuple[str, ...] | None = None, outbox: dict | None = None):
         self._common(tmp, bands, outbox)
-        self.robot_router = f"tcp/127.0.0.1:{free_port()}"
+        self.robot_peers = tuple(f"{n}=tcp/127.0.0.1:{free_port()}" for n in ("camera", "filter", "detector"))
         self.base_router = f"tcp/127.0.0.1:{free_port()}"
         self.ui_port = free_port()
         base_link = f"127.0.0.1:{free_port()}"
@@ -266,7 +273,7 @@ class RelayWorld(World):
         try:
             self.relay = RelayThread(("127.0.0.1", int(base_link.rsplit(":", 1)[1])), settings, seed)
             self.control, self.control_addr = self.relay.control, self.relay.control_addr
-            self._routers(base_link, self.relay.endpoint)
+            self._base_router(base_link, self.relay.endpoint)
         except BaseException:
             self.close()
             raise

@@ -1,4 +1,4 @@
-"""Helpers of the link and chaos tests: an in-process relay, the two-router topology, latency probes."""
+"""Helpers of the link and chaos tests: an in-process relay, the product's link topology, latency probes."""
 from __future__ import annotations
 
 import asyncio
@@ -14,6 +14,7 @@ from services.link.emulator import LinkSettings
 from services.link import topology
 from services.link.control import LinkControl, serve_control
 from services.link.relay import Relay
+from shared.wire.protocol import Keys
 from tests.procs import free_port
 
 
@@ -64,38 +65,40 @@ def link_cfg(**link):
     return cfg.override({("link", k): v for k, v in link.items()})
 
 
-class TwoRouters:
-    """Robot router ══ relay ══ base router, all in this process on loopback (sessions, not processes)."""
+class PeerLink:
+    """Robot peers ══ relay ══ base router, all in this process on loopback (sessions, not processes):
+    the product's topology, built by ``services.link.topology``. The base router is open from the
+    start; :meth:`robot_peer` opens a robot service's session (``camera``, ``filter``: they listen on
+    free ports; any other name links to both) through the relay."""
 
     def __init__(self, settings: LinkSettings | None = None, bands=("0-3", "4-7"), tls_files: dict | None = None,
                  robot_tls_files: dict | None = None):
-        self.base_port, self.link_port, self.robot_port = free_port(), free_port(), free_port()
+        self.base_port, self.link_port = free_port(), free_port()
         base_cfg = link_cfg(priority_bands=list(bands), **(tls_files or {}))
-        robot_cfg = link_cfg(priority_bands=list(bands), **(robot_tls_files or tls_files or {}))
         self.base_endpoint = f"tcp/127.0.0.1:{self.base_port}"
-        self.robot_endpoint = f"tcp/127.0.0.1:{self.robot_port}"
         self.base = zenoh.open(topology.base_router_config(base_cfg, [self.base_endpoint], f"127.0.0.1:{self.link_port}"))
+        # what the base router process shows (services/link/router.py); the robot peers' guard looks for it
+        self.token = self.base.liveliness().declare_token(Keys(base_cfg.bus.prefix).alive("base", "router"))
         self.relay = RelayThread(("127.0.0.1", self.link_port), settings)
-        self._robot_conf = lambda: topology.robot_router_config(robot_cfg, [self.robot_endpoint], self.relay.endpoint)
-        self.robot = zenoh.open(self._robot_conf())
-        self.restarts = 0
+        peers = [f"{n}=tcp/127.0.0.1:{free_port()}" for n in ("camera", "filter")]
+        self.robot_cfg = link_cfg(priority_bands=list(bands), relay_listen=self.relay.endpoint, robot_peers=peers,
+                                  **(robot_tls_files or tls_files or {}))
+        self.sessions: list = []
 
-    def restart_robot(self) -> None:
-        """Close and reopen the robot router with the same config: what ``services.link.watchdog``
-        makes the product's robot router do (a re-exec) when the base never answers on new links."""
-        self.robot.close()
-        self.robot = zenoh.open(self._robot_conf())
-        self.restarts += 1
+    def robot_peer(self, name: str = "filter"):
+        session = zenoh.open(topology.robot_peer_config(self.robot_cfg, name))
+        self.sessions.append(session)
+        return session
 
     def linked(self) -> bool:
-        """The robot router has a transport to the base with at least one link (zenoh may keep a
+        """The base router has a transport to a robot peer with at least one link (zenoh may keep a
         transport whose links are all gone; that one does not count)."""
-        from services.link.router import link_view
-        routers, links = link_view(self.robot)
-        return bool(routers and links)
+        from services.link.router import peer_links
+        peers, links = peer_links(self.base)
+        return bool(peers and links)
 
     def close(self) -> None:
-        for s in (self.robot, self.base):
+        for s in (*self.sessions, self.base):
             try:
                 s.close()
             except Exception:

@@ -2,28 +2,46 @@
 
 ``python -m tests.chaos_probe ping --connect EP --key K --hz 5 --seconds 20`` puts its send time
 (Unix seconds) on K with the ``control`` QoS; ``… listen --connect EP --key K --out FILE`` writes
-``sent received`` per sample. Both sides are on one host, so one clock.
+``sent received`` per sample. Both sides are on one host, so one clock. On the robot side
+``--peer --link HOST:PORT --peers NAME=EP ...`` instead of ``--connect``: a zenoh peer of the robot
+services and, through the link, of the base router, as a robot service is.
 """
 from __future__ import annotations
 
 import argparse
 import time
 
-from shared.wire.bus import open_session, qos_kwargs
+import zenoh
+
+from shared.wire.bus import qos_kwargs, zenoh_config
 from shared.config import load_config
 
 
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("mode", choices=["ping", "listen"])
-    p.add_argument("--connect", required=True)
+    p.add_argument("--connect")
+    p.add_argument("--peer", action="store_true")
+    p.add_argument("--link")
+    p.add_argument("--peers", nargs="+", default=[])
     p.add_argument("--key", required=True)
     p.add_argument("--hz", type=float, default=5.0)
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--qos", default="control")
     p.add_argument("--out")
     a = p.parse_args()
-    with open_session(load_config(env={}).zenoh, connect=[a.connect]) as s:
+    cfg = load_config(env=None if a.peer else {})   # a peer takes the world's link settings (bands)
+    if a.peer:   # as a robot service is: a peer with its link guard
+        import logging
+
+        from services.link.topology import service_session
+
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s [probe] %(levelname)s %(message)s")
+        cfg = cfg.override({("zenoh", "mode"): "peer", ("link", "robot_peers"): a.peers, ("link", "relay_listen"): a.link})
+        opened = service_session(cfg, "probe", logging.getLogger("probe"))
+    else:
+        opened = zenoh.open(zenoh_config(cfg.zenoh, connect=[a.connect]))
+    with opened as s:
         end = time.time() + a.seconds
         if a.mode == "ping":
             pub = s.declare_publisher(a.key, **qos_kwargs(a.qos))

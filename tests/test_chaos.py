@@ -1,4 +1,4 @@
-"""Chaos suite: real routers, filter, camera, inbox and UI, the robot and base sides joined only by an
+"""Chaos suite: the real base router, robot peers (filter, camera, detector), inbox and UI, the robot and base sides joined only by an
 impaired link (tests/chaos_env.py), each scenario in two worlds: ``tun``, two network namespaces
 joined by a TUN forwarder that drops and delays real IP packets (needs root), and ``relay``, the
 same processes on loopback joined by the TCP relay (no root: it blacks out, resets, delays and
@@ -102,6 +102,11 @@ def assert_delivery(f: dict) -> None:
     assert f["acked"] == f["delivered"], f                             # dropped from the outbox only on its ack
 
 
+def links_up(w: World) -> int:
+    """How many robot peers the base router has seen link up so far (its log)."""
+    return w.procs["base-router"].output.count("link up: peer")
+
+
 def arrival_order_after(w: World, t: float) -> list[float]:
     return [r["score"] for r in w.base_scenes() if r["received"] >= t]
 
@@ -120,10 +125,11 @@ def test_blackout_during_a_burst(world_factory, tmp_path):
     t_down = time.time()
     time.sleep(10.0)
     during = delivery_facts(w)
+    links_before = links_up(w)                                         # the 3-s lease has ended them by now
     assert wait_for(lambda: not w.procs["camera"].alive(), 60)        # the burst is over, outbox full
     w.control.set({"up": True})
     t_up = time.time()
-    assert wait_for(lambda: w.procs["base-router"].output.count("link up") >= 2, 30), w.procs["base-router"].output
+    assert wait_for(lambda: links_up(w) > links_before, 30), w.procs["base-router"].output
     t_link = time.time()
     ok = wait_for(lambda: drained(delivery_facts(w)), 90)
     t_drained = time.time()
@@ -138,8 +144,7 @@ def test_blackout_during_a_burst(world_factory, tmp_path):
               "drained_after_restore_s": round(t_drained - t_up, 2),
               "scores_after_restore": [round(s, 4) for s in order],
               "descending_after_restore": order == sorted(order, reverse=True),
-              "router_logs": [l.strip() for n in ("robot-router", "base-router") for l in w.procs[n].lines
-                              if "link" in l][-12:],
+              "router_logs": [l.strip() for l in w.procs["base-router"].lines if "link" in l][-12:],
               "elapsed_s": round(time.time() - t_start, 1)}
     report(w, "2_blackout_10s_burst", result)
     assert ok, result
@@ -164,7 +169,8 @@ def post_verdicts(w: World, scenes: list[dict], posted: list[str]) -> None:
 
 
 def test_filter_killed_with_scenes_in_its_outbox(world_factory, tmp_path):
-    """Scenario 5: the filter is SIGKILLed while its outbox holds scenes the link could not carry."""
+    """Scenario 5: the filter is SIGKILLed while its outbox holds scenes the link could not carry, and
+    restarted while the link is still down: the new peer must find the base by itself when it returns."""
     frames = make_frames(tmp_path / "frames", 40, seed=5)
     w = world_factory(outbox={"max_count": 100})
     w.start_inbox()
@@ -176,10 +182,10 @@ def test_filter_killed_with_scenes_in_its_outbox(world_factory, tmp_path):
     time.sleep(1.0)
     before = delivery_facts(w)
     filt.kill()                                                        # SIGKILL: no clean shutdown
+    filt = w.start_filter()                                            # the link still down
+    assert f"outbox holds {before['waiting']} scenes" in filt.output, (before, filt.output)
     w.control.set({"up": True})
     t_up = time.time()
-    filt = w.start_filter()
-    assert f"outbox holds {before['waiting']} scenes" in filt.output, (before, filt.output)
     ok = wait_for(lambda: drained(delivery_facts(w)), 90)
     drained_s = round(time.time() - t_up, 1)
     settled_ok, f = settle(w, 30)
@@ -221,7 +227,7 @@ def test_flapping_link_with_verdicts(world_factory, tmp_path):
     result = {**f, "flaps": 10, "down_s": 2, "up_s": 2, "verdicts_posted": len(posted),
               "verdicts_applied": f["feedback_applied"], "verdict_ids_applied_once": len(applied) == len(set(applied)),
               "verdicts_applied_in_order": applied == [v for v in posted if v in applied],
-              "link_lost_logged": w.procs["robot-router"].output.count("link lost"),
+              "link_lost_logged": w.procs["base-router"].output.count("link lost"),
               "drained_after_flapping_s": round(t_drained - t_end, 1)}
     result["selected_during_flapping"] = selected_flapping
     result["ui_redeliveries_logged"] = w.procs["ui"].output.count("appeared: sent")
@@ -266,9 +272,7 @@ def test_a_reset_of_every_connection_mid_traffic(world_factory, tmp_path):
               "verdicts_posted": len(posted), "verdicts_applied_after_s": round(t_verdicts - t_posted, 2)
               if verdicts_ok else None,
               "verdicts_applied_in_order": applied == [v for v in posted if v in applied],
-              "robot_router_restarts": w.procs["robot-router"].output.count("re-executing"),
-              "router_logs": [l.strip() for n in ("robot-router", "base-router") for l in w.procs[n].lines
-                              if "link" in l or "watchdog" in l][-14:]}
+              "router_logs": [l.strip() for l in w.procs["base-router"].lines if "link" in l][-14:]}
     report(w, "6_reset_mid_traffic", result)
     assert scenes_ok and verdicts_ok, result                          # both directions within 10 s
     assert ok, result
@@ -294,11 +298,11 @@ def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
     total = phase_a + phase_b + 5
     w.start("listen-up", "base", "tests.chaos_probe", ["listen", "--connect", w.base_router, "--key", "probe/up",
                                                       "--out", str(out_up), "--seconds", str(total + 10)])
-    w.start("listen-down", "robot", "tests.chaos_probe", ["listen", "--connect", w.robot_router, "--key", "probe/down",
+    w.start("listen-down", "robot", "tests.chaos_probe", ["listen", *w.probe_peer(), "--key", "probe/down",
                                                          "--out", str(out_down), "--seconds", str(total + 10)])
     assert w.procs["listen-up"].wait_for_output("listening", 30) and w.procs["listen-down"].wait_for_output("listening", 30)
     time.sleep(2.0)
-    w.start("ping-up", "robot", "tests.chaos_probe", ["ping", "--connect", w.robot_router, "--key", "probe/up",
+    w.start("ping-up", "robot", "tests.chaos_probe", ["ping", *w.probe_peer(), "--key", "probe/up",
                                                      "--seconds", str(total)])
     w.start("ping-down", "base", "tests.chaos_probe", ["ping", "--connect", w.base_router, "--key", "probe/down",
                                                       "--seconds", str(total)])
@@ -339,7 +343,7 @@ def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
                               "verdicts_applied_in_order": applied_lossy == [v for v in posted if v in applied_lossy],
                               "all_applied_before_the_loss_cleared": applied_lossy_ok},
               "forwarder": {k: v for k, v in w.control.status().items() if k in ("counters", "tail_dropped")},
-              "link_lost_logged": w.procs["robot-router"].output.count("link lost")}
+              "link_lost_logged": w.procs["base-router"].output.count("link lost")}
     report(w, "1_loss30_delay100_1mbit", result)
     # while the loss was on
     lossy = result["during_loss"]
@@ -444,11 +448,6 @@ def annotate(w: World, scene: dict, label: str, aid: str) -> bool:
                      {"verdict": "interesting", "boxes": [{"box": box, "label": label}], "id": aid}, 30) is not None
 
 
-def router_restarts(w) -> int:
-    """How often the robot router re-executed so far (its stuck-link work-around, docs/link.md)."""
-    return sum("re-executing" in l for l in w.procs["robot-router"].lines)
-
-
 def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_factory, tmp_path):
     """Scenario 4 (trainer part) + weights: the robot runs the trainer's latest head within 10 s of the link's return."""
     frames = make_frames(tmp_path / "frames", 200, seed=6, size=(320, 320))
@@ -461,7 +460,7 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     trainer = w.start("trainer", "base", "cli", trainer_args)
     w.start_filter()
     det = w.start("detector", "robot", "cli",
-                  ["robot", "detector", "--robot-id", ROBOT, "--connect", w.robot_router, "--state-dir", str(w.state)])
+                  ["robot", "detector", *w.robot_bus(), "--state-dir", str(w.state)])
     assert trainer.wait_for_output("listening on", 180), trainer.output
     assert det.wait_for_output("head from", 180), det.output
     w.start_camera(frames, fps=2, loop=True)
@@ -470,7 +469,6 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     assert annotate(w, scenes[0], "crab", "a-crab")
     assert wait_for(lambda: min(versions(w)) >= 1, 90), (versions(w), trainer.output[-2000:], det.output[-2000:])
     # outage: a new class is taught meanwhile; the trainer publishes into the dead link
-    restarts_at_down = router_restarts(w)
     w.control.set({"up": False})
     t_down = time.time()
     assert annotate(w, scenes[1], "diver", "a-diver")
@@ -481,7 +479,6 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     t_up = time.time()
     caught_up = wait_for(lambda: versions(w)[1] >= trainer_at_up, 30)
     t_caught = time.time()
-    restarts_to_catch_up = router_restarts(w) - restarts_at_down
     # when the detector applied the head it runs (its own clock, the same host's): the base only sees
     # it with its next status (0.5 s) and this poll (0.2 s); a head applied later still only overestimates
     applied_at = float(robot_status(w, ROBOT, "detector").get("head_applied_at", 0.0))
@@ -503,16 +500,13 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
               "robot_reached_it_after_s": round(t_after - t_restart, 2) if after_ok else None,
               "versions_at_end": versions(w),
               "trainer_restored_log": [l.strip() for l in trainer.lines if "restored" in l],
-              "robot_router_log": [l.strip() for l in w.procs["robot-router"].lines if "link" in l][-3:],
+              "base_router_log": [l.strip() for l in w.procs["base-router"].lines if "link" in l][-6:],
               "heads_applied_log": [l.strip() for l in det.lines if "applied" in l][-8:],
-              "robot_router_restarts": router_restarts(w),
-              "robot_router_restarts_outage_to_catch_up": restarts_to_catch_up,
               "measured_by": "head_applied_at in the detector's status (robot clock) - the link's return; "
                              "base_saw_it: when the base inbox had stored that status (period 0.5 s)"}
     report(w, "4b_trainer_heads_outage_restart", result)
     assert caught_up and after_ok, result
     # the weights guarantee (issue 17; docs/link.md): the latest head runs on the robot within 10 s of
-    # the link's return, however many times the robot router restarted meanwhile (5 s is the stretch
-    # goal: `robot_caught_up_after_restore_s` in the report). The head was put into the dead link, so
+    # the link's return (5 s is the stretch goal: `robot_caught_up_after_restore_s` in the report). The head was put into the dead link, so
     # it cannot have been applied before the return: a missing head_applied_at fails here too.
     assert t_up < applied_at <= t_up + 10.0, result

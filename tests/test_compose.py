@@ -18,7 +18,7 @@ from shared.config import load_config
 REPO = Path(__file__).resolve().parent.parent
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
 SERVICES = COMPOSE["services"]
-ROBOT_KINDS = {"router-robot", "camera", "filter", "detector"}
+ROBOT_KINDS = {"camera", "filter", "detector"}
 BASE_KINDS = {"router-base", "inbox", "trainer", "ui"}
 
 
@@ -26,11 +26,24 @@ def flag(cmd: list[str], name: str) -> str | None:
     return cmd[cmd.index(name) + 1] if name in cmd else None
 
 
+def peers(cmd: list[str]) -> dict[str, str]:
+    """A robot peer's ``--peers NAME=ENDPOINT ...`` as {name: endpoint}."""
+    if "--peers" not in cmd:
+        return {}
+    out = {}
+    for word in cmd[cmd.index("--peers") + 1:]:
+        if word.startswith("--"):
+            break
+        name, _, endpoint = word.partition("=")
+        out[name] = endpoint
+    return out
+
+
 def kind(cmd: list[str]) -> str:
-    """What a command runs: camera, filter, ..., router-robot, router-base, link."""
+    """What a command runs: camera, filter, ..., router-base, link."""
     words = cmd[1:3]
     if words[:2] == ["link", "router"]:
-        return f"router-{flag(cmd, '--side')}"
+        return "router-base"
     if words[0] == "link":
         return "link"
     return words[1] if words[0] in ("robot", "base") else words[0]
@@ -82,7 +95,8 @@ def test_robot_and_base_meet_only_through_a_link():
 
 
 def _listeners():
-    """(host service, port) -> networks, from every --listen/--link a service binds."""
+    """(host, port) -> networks, from every --listen/--link a service binds (on all interfaces:
+    reached by its service name) and every robot peer's own --peers entry (its service name)."""
     out = {}
     for name, s in SERVICES.items():
         cmd = s["command"]
@@ -95,7 +109,33 @@ def _listeners():
             host, port = re.sub(r"^\w+/", "", b).rsplit(":", 1)
             assert host == "0.0.0.0", f"{name} must listen on all interfaces in a container: {b}"
             out[(name, int(port))] = set(s["networks"])
+        if kind(cmd) in ROBOT_KINDS:
+            own = peers(cmd).get(kind(cmd))
+            assert own, f"{name} is a robot service without its own --peers entry"
+            host, port = re.sub(r"^\w+/", "", own).rsplit(":", 1)
+            assert host == name, f"{name} must listen for its peers at its own name: {own}"
+            out[(name, int(port))] = set(s["networks"])
     return out
+
+
+def test_robot_services_are_peers_of_one_mesh_that_reach_the_base_through_their_link():
+    cfg = load_config(env={})
+    native = dict(p.split("=", 1) for p in cfg.link.robot_peers)
+    meshes = {}
+    for name, s in SERVICES.items():
+        cmd = s["command"]
+        if kind(cmd) not in ROBOT_KINDS:
+            continue
+        assert flag(cmd, "--mode") == "peer", name
+        mesh = peers(cmd)
+        assert mesh.keys() == native.keys(), f"{name}: --peers must name every robot service: {mesh}"
+        assert all(int(ep.rsplit(":", 1)[1]) == int(native[n].rsplit(":", 1)[1]) for n, ep in mesh.items()), mesh
+        (net,) = s["networks"]
+        meshes.setdefault(net, set()).add(tuple(sorted(mesh.items())))
+        link = flag(cmd, "--link")
+        link_svc = [n for n, l in SERVICES.items() if kind(l["command"]) == "link" and net in l["networks"]]
+        assert link and link.split(":")[0] in link_svc, f"{name} must reach the base through its own link: {link}"
+    assert all(len(m) == 1 for m in meshes.values()), f"the services of one robot disagree on --peers: {meshes}"
 
 
 def test_every_dialled_endpoint_is_listened_on_a_shared_network():
@@ -103,8 +143,12 @@ def test_every_dialled_endpoint_is_listened_on_a_shared_network():
     for name, s in SERVICES.items():
         cmd = s["command"]
         dials = [flag(cmd, "--connect"), flag(cmd, "--upstream")]
-        if kind(cmd) == "router-robot":
+        if kind(cmd) in ROBOT_KINDS:
             dials.append(flag(cmd, "--link"))
+            dials += [ep for n, ep in peers(cmd).items() if n != kind(cmd)]
+        health = s.get("healthcheck", {}).get("test", [])
+        if len(health) > 1 and health[1] == "airint":
+            dials.append(flag(health[1:], "--connect"))
         for d in filter(None, dials):
             host, port = re.sub(r"^\w+/", "", d).rsplit(":", 1)
             assert (host, int(port)) in listeners, f"{name} dials {d}: nobody listens there"
@@ -114,8 +158,7 @@ def test_every_dialled_endpoint_is_listened_on_a_shared_network():
 def test_ports_and_keys_agree_with_the_native_defaults():
     cfg = load_config(env={})
     port = lambda endpoint: int(endpoint.rsplit(":", 1)[1])  # noqa: E731
-    native = {"router-robot": port(cfg.zenoh.router_listen[0]), "link": port(cfg.link.relay_listen),
-              "router-base": port(cfg.link.base_router_listen)}
+    native = {"link": port(cfg.link.relay_listen), "router-base": port(cfg.link.base_router_listen)}
     for s in SERVICES.values():
         cmd = s["command"]
         k = kind(cmd)
@@ -132,7 +175,7 @@ def test_each_robot_keeps_one_id_on_its_own_network():
     ids = {}
     for name, s in SERVICES.items():
         cmd = s["command"]
-        if kind(cmd) in ROBOT_KINDS - {"router-robot"}:
+        if kind(cmd) in ROBOT_KINDS:
             (net,) = s["networks"]
             ids.setdefault(net, set()).add(flag(cmd, "--robot-id"))
     assert all(len(v) == 1 for v in ids.values()), ids

@@ -18,12 +18,12 @@ from tests.procs import Service, free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.zenoh]
 
-SERVICES = ("base-router", "link", "robot-router", "camera", "filter", "inbox", "ui", "trainer", "detector")
+SERVICES = ("base-router", "link", "camera", "filter", "inbox", "ui", "trainer", "detector")
 
 
 def write_config(tmp: Path) -> tuple[Path, int]:
     ui_port = free_port()
-    ep = {name: free_port() for name in ("robot", "base", "base_link", "relay", "control")}
+    ep = {name: free_port() for name in ("robot", "base", "base_link", "relay", "control", "camera", "filter", "detector")}
     cfg = tmp / "run.toml"
     cfg.write_text(f"""
 [zenoh]
@@ -42,6 +42,7 @@ base_router_listen = "tcp/127.0.0.1:{ep['base']}"
 base_link_listen = "127.0.0.1:{ep['base_link']}"
 relay_listen = "127.0.0.1:{ep['relay']}"
 control = "127.0.0.1:{ep['control']}"
+robot_peers = ["camera=tcp/127.0.0.1:{ep['camera']}", "filter=tcp/127.0.0.1:{ep['filter']}", "detector=tcp/127.0.0.1:{ep['detector']}"]
 """)
     return cfg, ui_port
 

@@ -107,7 +107,7 @@ FAST_RESEND = {"AIRINT__OUTBOX__RESEND_TIMEOUT_S": "1.0", "AIRINT__RUNTIME__STAT
 
 def test_camera_filter_base_with_acks(router, frames_dir, tmp_path):
     base = ProbeBase(router)
-    recorded = Mailbox()  # what `airint eval mission` records on the robot router: the filter's scores
+    recorded = Mailbox()  # what `airint eval mission` records on the robot: the filter's scores
     score_sub = subscribe(base.session, KEYS.score(ROBOT), recorded)
     scores: list[FrameScore] = []
     filt = Service("filter", filter_args(router, tmp_path / "state"), FAST_RESEND)

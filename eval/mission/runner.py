@@ -3,14 +3,15 @@
 For every combination of link profile x k x seed, one *run*:
 
 1. a fresh state directory and config file (free loopback ports) under ``--out``;
-2. the real services as child processes: robot router, link emulator (``airint link relay``) and
-   base router (or one ``airint router`` with ``--link none``), ``base inbox``, ``ui``,
-   ``base trainer``, ``robot filter``, ``robot detector`` (trainer and detector only if the base
+2. the real services as child processes: the base router and the link emulator (``airint link
+   relay``; or one ``airint router`` with ``--link none``), ``base inbox``, ``ui``,
+   ``base trainer``, and the robot services as zenoh peers through the link, ``robot filter``,
+   ``robot detector``, ``robot camera`` (trainer and detector only if the base
    checkpoint exists), each logging to ``logs/NAME.log``, run by ``airint run``'s
    :class:`~services.launcher.Supervisor`; bounded waits for each to come up;
-3. a *monitor* (a zenoh client on the robot router, in this process) records every camera frame
-   (seq, JPEG bytes), every score the filter publishes, every detection, the robot's status
-   counters and every head the robot gets;
+3. a *monitor* (in this process: a robot peer that does not go through the link, and a client of
+   the base router for the heads) records every camera frame (seq, JPEG bytes), every score the
+   filter publishes, every detection, the robot's status counters and every head the trainer sends;
 4. a *simulated operator* (``eval/mission/operator.py``) judges the UI's queue over REST from the
    replay's ground truth (N / I with at most k boxes per class) after a human-like delay;
 5. the camera plays the replay ``--passes`` times (the second pass revisits every scene: there the
@@ -19,7 +20,7 @@ For every combination of link profile x k x seed, one *run*:
    ``finally``: SIGINT, then SIGTERM and SIGKILL.
 
 Per-frame scores come from the live filter itself (its ``FrameScore`` messages on
-``{prefix}/{robot}/score``, recorded on the robot router so they never cross the link), so AUC-OP
+``{prefix}/{robot}/score``, recorded on the robot so they never cross the link), so AUC-OP
 measures what the robot really computed, with the operator's feedback and the heads as they
 arrived. After the runs the held-out AP of every head
 version is computed offline (the recorded heads applied to the base checkpoint, pycocotools on
@@ -82,10 +83,16 @@ def _jsonable(o):
 
 
 # ---------------------------------------------------------------------------------------------
-# The monitor: what the robot side sees, recorded from a zenoh client on the robot router
+# The monitor: what the robot side sees, recorded from a robot peer that does not use the link
 # ---------------------------------------------------------------------------------------------
 class Monitor:
-    def __init__(self, cfg, robot_endpoint: str, robot: str):
+    def __init__(self, cfg, robot_conf, base_endpoint: str, robot: str):
+        """``robot_conf``: a session on the robot side that adds nothing to the link (a robot peer
+        that does not go through it, or the one router); heads and the trainer's status are watched
+        where they are published, on ``base_endpoint``: a subscriber for them on the robot side
+        would make the base send them once more across the link."""
+        import zenoh
+
         from shared.wire.bus import Mailbox, open_session
         from shared.wire.protocol import Keys
 
@@ -95,14 +102,14 @@ class Monitor:
         self.detections: list = []                       # the detector's Detections messages
         self.status: dict[str, dict] = {}                # service -> {"stamp", "counters", "seen"}
         self.trainer: dict | None = None
-        self.heads: list[tuple[float, bytes]] = []       # (time received, HeadUpdate payload)
+        self.heads: list[tuple[float, bytes]] = []       # (time seen at the base, HeadUpdate payload)
         # (kind, (time received, payload)); bounded: a full one refuses and counts (``overflowed``)
         self.inbox = Mailbox(10_000)
-        self.session = open_session(cfg.zenoh, connect=[robot_endpoint])
+        self.sessions = [zenoh.open(robot_conf), open_session(cfg.zenoh, connect=[base_endpoint])]
         k = self.keys
-        self.subs = [self.session.declare_subscriber(key, self._on(kind)) for kind, key in
-                     (("frame", k.frame(robot)), ("score", k.score(robot)), ("det", k.detections(robot)),
-                      ("status", k.status(robot)), ("head", k.head()), ("trainer", k.trainer_status()))]
+        watch = ((0, "frame", k.frame(robot)), (0, "score", k.score(robot)), (0, "det", k.detections(robot)),
+                 (0, "status", k.status(robot)), (1, "head", k.head()), (1, "trainer", k.trainer_status()))
+        self.subs = [self.sessions[i].declare_subscriber(key, self._on(kind)) for i, kind, key in watch]
 
     def _on(self, kind: str):
         def cb(sample) -> None:  # copy and return (decoding happens in poll())
@@ -137,29 +144,31 @@ class Monitor:
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
-        self.session.close()
+        for s in self.sessions:
+            s.close()
 
 
 class LinkTap:
-    """Payload bytes and messages per key expression that crossed the link, counted where they
-    arrive: a zenoh client on each side's router subscribed to ``Keys.crossing`` of that side's
-    incoming direction (expressions the far side's services subscribe to anyway, so the tap adds
-    no traffic to the link). The callbacks only add two integers."""
+    """Payload bytes and messages per key expression that crossed the link, counted on the base
+    router by a zenoh client subscribed to ``Keys.crossing``: robot -> base where they arrive, base
+    -> robot where they leave. Each expression is one a service on the far side subscribes to anyway,
+    so the tap adds no traffic to the link; and each base -> robot expression has one subscriber on
+    the robot (acks and verdicts the filter, heads and the trainer's status the detector), so a put
+    the base makes for the robot crosses the link once. (A tap on the robot side would have to be a
+    robot peer's client, and that peer would then subscribe, through the link, to what it does not
+    use.) The callbacks only add two integers."""
 
-    def __init__(self, cfg, robot_endpoint: str, base_endpoint: str, robot: str):
+    def __init__(self, cfg, base_endpoint: str, robot: str):
         from shared.wire.bus import open_session
         from shared.wire.protocol import Keys
 
         self.lock = threading.Lock()
         self.counts: dict[str, list] = {}            # name -> [direction, key, messages, bytes]
-        self.sessions, self.subs = [], []
-        for endpoint, arriving in ((base_endpoint, "up"), (robot_endpoint, "down")):
-            session = open_session(cfg.zenoh, connect=[endpoint])
-            self.sessions.append(session)
-            for name, (direction, key) in Keys(cfg.bus.prefix).crossing(robot).items():
-                if direction == arriving:
-                    self.counts[name] = [direction, key, 0, 0]
-                    self.subs.append(session.declare_subscriber(key, self._on(name)))
+        session = open_session(cfg.zenoh, connect=[base_endpoint])
+        self.sessions, self.subs = [session], []
+        for name, (direction, key) in Keys(cfg.bus.prefix).crossing(robot).items():
+            self.counts[name] = [direction, key, 0, 0]
+            self.subs.append(session.declare_subscriber(key, self._on(name)))
 
     def _on(self, name: str):
         def cb(sample) -> None:
@@ -221,6 +230,7 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
     ports = {k: free_port() for k in ("robot", "relay", "base_link", "base", "control", "ui")}
     robot_ep, base_ep = f"tcp/127.0.0.1:{ports['robot']}", f"tcp/127.0.0.1:{ports['base']}"
     seed = opts["seed"]
+    peers = [f"{n}=tcp/127.0.0.1:{free_port()}" for n in ("camera", "filter", "detector")]
     sections = {
         "zenoh": {"connect": [robot_ep], "router_listen": [robot_ep]},
         "runtime": {"state_dir": str(state), "torch_threads": 1},
@@ -232,7 +242,7 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
         "trainer": {"image_root": str(base_dir)},
         "link": {"base_router_listen": base_ep, "base_link_listen": f"127.0.0.1:{ports['base_link']}",
                  "relay_listen": f"127.0.0.1:{ports['relay']}", "control": f"127.0.0.1:{ports['control']}",
-                 "seed": seed},
+                 "robot_peers": peers, "seed": seed},
     }
     if opts.get("ratio") is not None:
         sections["trainer"]["ratio"] = float(opts["ratio"])
@@ -265,21 +275,26 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
     try:
         t_start = time.monotonic()
         base_connect = [base_ep] if use_link else [robot_ep]
+        robot_args = ("--mode", "peer") if use_link else ()   # robot services: peers on the link
         if use_link:
-            start("base-router", "link", "router", "--side", "base")
+            start("base-router", "link", "router")
             start("link", "link", "relay")
-            start("robot-router", "link", "router", "--side", "robot")
         else:
             start("router", "router")
         start("inbox", "base", "inbox", "--connect", *base_connect)
         start("ui", "ui", "--connect", *base_connect)
-        start("filter", "robot", "filter")
+        start("filter", "robot", "filter", *robot_args)
         if opts["detector"]:
             start("trainer", "base", "trainer", "--connect", *base_connect)
-            start("detector", "robot", "detector")
-        monitor = Monitor(cfg, robot_ep, cfg.bus.robot_id)
-        if use_link:
-            tap = LinkTap(cfg, robot_ep, base_ep, cfg.bus.robot_id)
+            start("detector", "robot", "detector", *robot_args)
+        if use_link:   # a robot peer of the others that does not go through the link
+            from services.link.topology import robot_peer_config
+            monitor = Monitor(cfg, robot_peer_config(cfg, "monitor", through_link=False), base_connect[0],
+                              cfg.bus.robot_id)
+            tap = LinkTap(cfg, base_ep, cfg.bus.robot_id)
+        else:
+            from shared.wire.bus import zenoh_config
+            monitor = Monitor(cfg, zenoh_config(cfg.zenoh), robot_ep, cfg.bus.robot_id)
         ui_url = f"http://127.0.0.1:{ports['ui']}"
         robot_id = cfg.bus.robot_id
 
@@ -314,7 +329,7 @@ def run_once(name: str, run_dir: Path, opts: dict, base_cfg) -> dict:
         op_thread = threading.Thread(target=operator.run, args=(stop_operator,), daemon=True, name="operator")
         op_thread.start()
         record["t0"] = time.time()
-        start("camera", "robot", "camera")
+        start("camera", "robot", "camera", *robot_args)
         mission_timeout = frames / opts["fps"] * 2.0 + 60.0
         _wait(lambda: (monitor.poll(), monitor.max_frame() >= frames - 1)[1], mission_timeout, procs,
               f"the camera's {frames} frames")

@@ -1,4 +1,4 @@
-"""The link emulator between the robot router and the base router (docs/link.md).
+"""The link emulator between the robot peers and the base router (docs/link.md).
 
 ``relay``: a TCP relay (no root; ``make run``, docker compose). ``tun``: a TUN forwarder between
 two network namespaces (root; the chaos tests). Both are driven by ``control``: one small HTTP

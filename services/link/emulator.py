@@ -1,6 +1,6 @@
 """The link emulator's logic, free of I/O: link settings, impairment decisions, token bucket, schedules.
 
-Both emulators (``services/link/relay.py``, a TCP relay between two routers, and
+Both emulators (``services/link/relay.py``, a TCP relay between the robot peers and the base router, and
 ``services/link/tun.py``, a TUN forwarder between two network namespaces) ask the same
 :class:`Impairment` what to do with each unit they carry: a chunk of a TCP byte stream for the
 relay, an IP packet for the forwarder.

@@ -1,4 +1,4 @@
-"""``airint link relay``: a TCP relay between the robot router and the base router that impairs.
+"""``airint link relay``: a TCP relay between the robot peers and the base router that impairs.
 
 Every connection accepted on ``listen`` gets its own connection to ``upstream``; two pumps per
 connection (robot→base "up", base→robot "down") carry chunks through ``services.link.emulator.Impairment``:

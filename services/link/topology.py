@@ -1,21 +1,32 @@
-"""The robot/base topology: two routers joined only by the link (docs/link.md).
+"""The robot/base topology: the robot's services are zenoh peers, the base has one router (docs/link.md).
 
 ::
 
-  robot services ──▶ robot router ══ link (relay / TUN forwarder / radio) ══▶ base router ◀── base services
-                    (zenoh.router_listen)  connects with one TCP           (link.base_link_listen +
-                                           connection per priority band     link.base_router_listen)
+  camera ◀─▶ filter ◀─▶ detector      ══ link (relay / TUN forwarder / radio) ══▶ base router ◀── base services
+  (zenoh peers on the robot: each       each peer: one TCP connection per          (link.base_link_listen +
+   listens at its link.robot_peers       priority band to the base router           link.base_router_listen)
+   endpoint, links to the earlier ones)
 
-The robot router connects to the base through the link with one endpoint per zenoh priority band
-(``tcp/HOST:PORT?prio=0-3``, ``…?prio=4-7``), so weights, acks and verdicts (priorities 2-3) do not
-queue behind scene JPEGs (4) in one TCP stream; both routers admit that many links per session
-(``transport/unicast/max_links``). The routers' lease is short (``link.lease_ms``) so a dead link is
-noticed in seconds, and the robot router retries every ``link.connect_retry_ms``.
+Every robot service connects through the link to the base router itself, with one endpoint per
+zenoh priority band (``tcp/HOST:PORT?prio=0-3``, ``…?prio=4-7``), so weights, acks and verdicts
+(priorities 2-3) do not queue behind scene JPEGs (4) in one TCP stream; the base router and the
+peers admit that many links per session (``transport/unicast/max_links``). On the robot the peers
+link to each other directly (a full mesh on ``link.robot_peers``), so camera → filter → detector
+traffic never needs the link and keeps flowing while it is down.
 
-This module only builds configurations; the routers are ``airint link router --side robot|base``.
+Why no robot router: zenoh 1.10.2's router⇄router sessions came back from link faults with routing
+stuck in one direction (docs/link.md, "The alternatives the issue named": 12-19 of 20 runs after
+an early reset, whatever the settings); peers of the base router recovered in 60 of 60 runs with
+nothing watching them. The lease is short (``link.lease_ms``) so a dead link is noticed in
+seconds, and each peer retries every ``link.connect_retry_ms``. Each peer's session also runs a
+link guard (``services/link/guard.py``): under heavy loss one band link can die while zenoh keeps
+the transport, and what it carried is lost for good unless the transport is rebuilt whole.
+
+This module only builds configurations; the base router is ``airint link router``.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from typing import Sequence
@@ -83,13 +94,69 @@ def _finish(conf: zenoh.Config, cfg) -> zenoh.Config:
     return conf
 
 
-def robot_router_config(cfg, listen: Sequence[str] | None = None, link_to: str | None = None) -> zenoh.Config:
-    """The robot router: robot services connect to ``listen``; it connects through the link."""
+def robot_peers(cfg) -> list[tuple[str, str]]:
+    """``link.robot_peers`` (``"camera=tcp/127.0.0.1:7451"``, …) → [("camera", "tcp/127.0.0.1:7451"), …]."""
+    out: list[tuple[str, str]] = []
+    for entry in cfg.link.robot_peers:
+        name, sep, endpoint = str(entry).partition("=")
+        name, endpoint = name.strip(), endpoint.strip()
+        if not sep or not name or "/" not in endpoint:
+            raise ValueError(f"link.robot_peers: {entry!r} is not NAME=ENDPOINT like camera=tcp/127.0.0.1:7451")
+        if name in {n for n, _ in out}:
+            raise ValueError(f"link.robot_peers: {name!r} is named twice")
+        out.append((name, endpoint))
+    return out
+
+
+def robot_peer_config(cfg, name: str, link_to: str | None = None, through_link: bool = True) -> zenoh.Config:
+    """The session of robot service ``name`` as a zenoh peer.
+
+    A service named in ``link.robot_peers`` listens at its endpoint and connects to the ones listed
+    before it (every pair has one link, dialled by the later one; a restarted service is found
+    again by the other side's retry or its own); any other robot-side session (a probe, a test)
+    listens nowhere and connects to all of them. ``through_link``: also connect to the base router
+    through the link (``link_to`` or ``link.relay_listen``), one endpoint per priority band.
+    """
     link = cfg.link
-    connect = link_endpoints(link_to or link.relay_listen, link.priority_bands, link.tls)
-    conf = zenoh_config(_link_zenoh(cfg), mode="router", connect=connect,
-                        listen=list(listen or cfg.zenoh.router_listen))
+    peers = robot_peers(cfg)
+    names = [n for n, _ in peers]
+    listen = [ep for n, ep in peers if n == name]
+    local = [ep for _, ep in (peers[: names.index(name)] if name in names else peers)]
+    connect = local + (link_endpoints(link_to or link.relay_listen, link.priority_bands, link.tls)
+                       if through_link else [])
+    conf = zenoh_config(_link_zenoh(cfg), mode="peer", connect=connect, listen=listen)
+    # Only the endpoints given: gossip would have the base router tell one robot's peers about every
+    # other robot's peers (robot-local addresses among them), and they would dial them.
+    conf.insert_json5("scouting/gossip/enabled", "false")
     return _finish(conf, cfg)
+
+
+@contextlib.contextmanager
+def service_session(cfg, name: str, log):
+    """Open robot service ``name``'s session (:func:`service_config`); a peer's also gets its link
+    guard (``services/link/guard.py``). Both are closed on exit."""
+    session = zenoh.open(service_config(cfg, name))
+    guard = None
+    try:
+        if cfg.zenoh.mode == "peer":
+            from services.link.guard import SessionGuard, Thresholds
+            from shared.wire.protocol import Keys
+
+            guard = SessionGuard(session, Keys(cfg.bus.prefix).alive("base", "router"),
+                                 Thresholds.from_lease(cfg.link.lease_ms / 1000.0), log)
+        yield session
+    finally:
+        if guard is not None:
+            guard.close()
+        session.close()
+
+
+def service_config(cfg, name: str) -> zenoh.Config:
+    """The session of robot service ``name``: a robot peer (above) when ``zenoh.mode`` is ``peer``,
+    else what ``[zenoh]`` says (a client of ``zenoh.connect``: one router for everything)."""
+    if cfg.zenoh.mode == "peer":
+        return robot_peer_config(cfg, name)
+    return zenoh_config(cfg.zenoh)
 
 
 def base_link_endpoint(cfg, host_port: str | None = None) -> str:
@@ -101,4 +168,8 @@ def base_router_config(cfg, listen: Sequence[str] | None = None, link_listen: st
     """The base router: base services connect to ``listen``; the link arrives at ``link_listen``."""
     endpoints = list(listen or [cfg.link.base_router_listen]) + [base_link_endpoint(cfg, link_listen)]
     conf = zenoh_config(_link_zenoh(cfg), mode="router", connect=[], listen=endpoints)
+    # The robot's peers link to each other on the robot; a router that "brokered" between two of
+    # them it thought unlinked (a peer restarting) would route robot-local traffic, camera frames
+    # among it, over the link and back.
+    conf.insert_json5("routing/router/peers_failover_brokering", "false")
     return _finish(conf, cfg)

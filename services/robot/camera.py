@@ -6,9 +6,10 @@ import time
 import cv2
 import numpy as np
 
-from shared.wire.bus import RateMeter, declare_publisher, open_session
+from shared.wire.bus import RateMeter, declare_publisher
 from shared.wire.protocol import Frame, Keys, ProtocolError, decode
 from services.robot.sources import SourceError, frames
+from services.link.topology import service_session
 from services.runtime import StatusReporter, start_service, stop_event
 
 
@@ -42,7 +43,7 @@ def main(cfg, replay_factory=None) -> int:
     if first is None:
         log.error("source %s gave no frame", cam.source)
         return 2
-    with open_session(cfg.zenoh) as session:
+    with service_session(cfg, "camera", log) as session:
         publisher = declare_publisher(session, keys.frame(robot), "frame")
         token = session.liveliness().declare_token(keys.alive(robot, "camera"))
         status = StatusReporter(session, keys, robot, "camera", cfg.runtime.status_period_s)

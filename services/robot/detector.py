@@ -17,11 +17,12 @@ import time
 
 import zenoh
 
-from shared.wire.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, subscribe
+from shared.wire.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, subscribe
 from shared.detection.model import detect, fold_batchnorm, last_layer, load_checkpoint, model_id, set_test_proposals
 from shared.detection.headsync import HeadRejected, apply_head
 from shared.wire.protocol import Detections, HeadUpdate, Keys, ProtocolError, TrainerStatus, decode
 from services.robot.camera import decode_frame
+from services.link.topology import service_session
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
 log = logging.getLogger("detector")
@@ -172,7 +173,7 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
         if sample.kind == zenoh.SampleKind.PUT:
             trainer_up.offer(str(sample.key_expr), b"")
 
-    with open_session(cfg.zenoh) as session:
+    with service_session(cfg, "detector", log) as session:
         subs = [subscribe(session, keys.frame(robot), frames), subscribe(session, keys.head(), heads),
                 subscribe(session, keys.trainer_status(), trainer_status),
                 session.liveliness().declare_subscriber(keys.alive("base", "trainer"), on_token, history=True)]

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import zenoh
 
-from shared.wire.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, open_session, put, subscribe
+from shared.wire.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, put, subscribe
 from shared.vision.interest import InterestScorer
 from shared.wire.protocol import (Detections, Feedback, FeedbackAck, FrameScore, Keys, ProtocolError, Scene, SceneAck,
                                   decode)
@@ -27,6 +27,7 @@ from shared.vision.selection import make_selector
 from services.robot.feedback import FeedbackOrder
 from services.robot.outbox import Outbox, PendingScene
 from services.robot.camera import decode_frame
+from services.link.topology import service_session
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
 log = logging.getLogger("filter")
@@ -212,7 +213,7 @@ def main(cfg) -> int:
     # the filter must keep scoring (and selecting) frames meanwhile.
     sender, sending = ThreadPoolExecutor(1, thread_name_prefix="scene-sender"), None
     acker, acking = ThreadPoolExecutor(1, thread_name_prefix="feedback-acker"), None  # same reason
-    with open_session(cfg.zenoh) as session:
+    with service_session(cfg, "filter", log) as session:
         subs = [subscribe(session, keys.frame(robot), frames),
                 subscribe(session, keys.scene_ack(robot), control),
                 subscribe(session, keys.feedback(robot), control),

@@ -110,7 +110,7 @@ class Keys:
         """What crosses the radio link for ``robot``: name -> (direction, key expression), "up" robot
         -> base, "down" base -> robot. Each expression is one that a service on the far side already
         subscribes to (or lies inside one), so a counter subscribed to it there routes nothing new.
-        Not here: liveliness tokens, the routers' ping and head query replies (queries, not puts)."""
+        Not here: liveliness tokens and head query replies (queries, not puts)."""
         return {"scene": ("up", self.scenes(robot)), "status": ("up", self.status(robot)),
                 "feedback-ack": ("up", self.feedback_ack(robot)),
                 "head": ("down", self.head()), "trainer-status": ("down", self.trainer_status()),
