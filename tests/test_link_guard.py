@@ -9,14 +9,15 @@ import time
 import pytest
 
 from services.link.guard import Cut, LinkGuard, SessionGuard, State, Thresholds, _addr, shutdown_sockets
+from services.link import topology
 
-T = Thresholds(token_unseen_s=6.0, holdoff_s=4.0)
+T = Thresholds(token_unseen_s=6.0, holdoff_s=4.0, orphan_s=3.0)
 A, B = ("tcp/127.0.0.1:5001", "tcp/127.0.0.1:7448?prio=0-3"), ("tcp/127.0.0.1:5002", "tcp/127.0.0.1:7448?prio=4-7")
 A2, B2 = ("tcp/127.0.0.1:5003", A[1]), ("tcp/127.0.0.1:5004", B[1])
 
 
 def test_thresholds_follow_the_lease():
-    assert Thresholds.from_lease(3.0) == Thresholds(token_unseen_s=6.0, holdoff_s=4.0)
+    assert Thresholds.from_lease(3.0) == Thresholds(token_unseen_s=6.0, holdoff_s=4.0, orphan_s=3.0)
 
 
 def test_no_links_is_down_and_never_cuts():
@@ -89,6 +90,99 @@ def test_a_partial_loss_during_the_hold_off_is_cut_after_it():
     g.observe(6.5, [A2, B2], True)
     assert g.observe(7.0, [A2], True) is None                       # B2 lost inside the hold-off
     assert g.observe(10.0, [A2], True).reason == "partial-loss"
+
+
+def test_a_transport_without_links_asks_for_a_reopen_after_orphan_s():
+    """Gap 3 (docs/link.md): the session keeps the base router's transport with no link in it;
+    there is nothing to cut, so the guard asks for the session to be reopened, and again only after
+    another orphan_s."""
+    g = LinkGuard(T)
+    g.observe(0.0, [A, B], True)
+    assert g.observe(1.0, [], True, transport=True) is None and g.state is State.ORPHANED
+    assert g.observe(3.9, [], True, transport=True) is None
+    cut = g.observe(4.0, [], True, transport=True)
+    assert cut is not None and cut.reason == "orphaned" and cut.reopen
+    assert g.observe(4.1, [], True, transport=True) is None
+    assert g.observe(7.0, [], True, transport=True).reopen
+    assert g.cuts == 2
+
+
+def test_a_transport_that_closes_or_gets_links_again_is_no_orphan():
+    g = LinkGuard(T)
+    g.observe(0.0, [A, B], True)
+    assert g.observe(1.0, [], True, transport=True) is None         # a link closing: a moment without links
+    assert g.observe(1.1, [], False, transport=False) is None and g.state is State.DOWN
+    assert g.observe(9.0, [], False, transport=False) is None       # a long outage is not an orphan
+    assert g.observe(9.5, [], False, transport=True) is None
+    assert g.observe(10.0, [A2, B2], True, transport=True) is None and g.state is State.UP
+    assert g.observe(20.0, [A2, B2], True, transport=True) is None
+    assert g.observe(21.0, [], True, transport=True) is None        # orphaned again: a fresh clock
+    assert g.observe(23.9, [], True, transport=True) is None
+    assert g.cuts == 0
+
+
+class _Shown:
+    """What a session's ``info`` shows: a router transport, and links in it or not."""
+
+    class _T:
+        def __init__(self, whatami):
+            self.zid, self.whatami = "b0", whatami
+
+    def __init__(self, links):
+        import zenoh
+
+        self._links = links
+        self.info = self
+        self.transports = lambda: [self._T(zenoh.WhatAmI.ROUTER)]
+
+    def links(self):
+        return self._links
+
+    def liveliness(self):
+        return self
+
+    def declare_subscriber(self, *a, **k):
+        return self
+
+    def undeclare(self):
+        pass
+
+
+def test_the_session_guard_sets_lost_for_an_orphaned_transport():
+    """The wiring from what a session shows to ``lost``, which ends the service's loop
+    (:func:`services.link.topology.service_sessions`); the rule itself is tested above."""
+    shown = _Shown(links=[])
+    guard = SessionGuard(shown, "airint/alive/base/router", Thresholds(6.0, 4.0, orphan_s=0.3),
+                         logging.getLogger("test-guard"), cut=lambda links: pytest.fail("nothing to cut"))
+    try:
+        assert guard.lost.wait(3.0)
+        assert guard.guard.state is State.ORPHANED
+    finally:
+        guard.close()
+
+
+def test_service_sessions_reopen_only_when_lost(monkeypatch):
+    """A lost session is closed before the next one opens; stop or a healthy end opens none."""
+    import threading as th
+
+    events = []
+
+    class Opened:
+        def __init__(self, cfg, name, log):
+            self.n = sum(1 for e in events if e[0] == "open")
+            events.append(("open", self.n))
+            self.lost = self.n < 2          # the first two sessions are found orphaned
+
+        def close(self):
+            events.append(("close", self.n))
+
+    monkeypatch.setattr(topology, "ServiceSession", Opened)
+    stop = th.Event()
+    seen = [o.n for o in topology.service_sessions(None, "filter", logging.getLogger("t"), stop)]
+    assert seen == [0, 1, 2]
+    assert events == [("open", 0), ("close", 0), ("open", 1), ("close", 1), ("open", 2), ("close", 2)]
+    stop.set()
+    assert list(topology.service_sessions(None, "filter", logging.getLogger("t"), stop)) == []
 
 
 def test_addresses_of_locators():

@@ -23,6 +23,7 @@ carries out a cut by shutting down the TCP sockets of the session's links to the
 state                     the session shows
 ========================  ==========================================================================
 ``down``                  no link to the base router (the link is down; nothing to repair)
+``orphaned``              a transport to the base router, but no link in it
 ``unverified``            links to the base router, but not its liveliness token
                           (``{prefix}/alive/base/router``) since they came up or it vanished
 ``up``                    links to the base router and its token
@@ -34,6 +35,15 @@ It cuts (first match), never twice within ``holdoff_s``:
    transport lived on without what the dead link carried;
 2. ``token-unseen``: ``unverified`` for ``token_unseen_s``: a fresh transport brings the base
    router's token within a round trip or two; without it, declarations were lost.
+
+and it asks for the session to be **reopened** (``orphaned``, :attr:`Cut.reopen`) when the session
+has kept a transport to the base router without any link for ``orphan_s``. zenoh 1.10.2 closes a
+transport when its last link closes, but one clean-clone chaos run (flapping, tun world,
+2026-12-18) left the filter's session with the base router's transport and its declarations and no
+link for two minutes: zenoh neither reconnected (a peer dials an endpoint again only once its
+transport closed) nor dropped the base's tokens. There is no socket left to cut and the Python API
+cannot close one transport, so the service closes its session and opens a new one (the robot
+services run their loop per session: :func:`services.link.topology.service_sessions`).
 """
 from __future__ import annotations
 
@@ -47,26 +57,30 @@ from typing import Callable, Iterable
 
 class State(enum.Enum):
     DOWN = "down"
+    ORPHANED = "orphaned"
     UNVERIFIED = "unverified"
     UP = "up"
 
 
 @dataclass(frozen=True)
 class Cut:
-    reason: str      # partial-loss | token-unseen
+    reason: str      # partial-loss | token-unseen | orphaned
     message: str
+    reopen: bool = False   # no socket to cut: the session itself must be closed and opened again
 
 
 @dataclass(frozen=True)
 class Thresholds:
     token_unseen_s: float
     holdoff_s: float
+    orphan_s: float
 
     @classmethod
     def from_lease(cls, lease_s: float) -> "Thresholds":
         """Two leases for the token (what the former robot router's watchdog waited), one lease +
-        1 s between cuts (the far end's old transport has expired by then)."""
-        return cls(token_unseen_s=2.0 * lease_s, holdoff_s=lease_s + 1.0)
+        1 s between cuts (the far end's old transport has expired by then), one lease for a
+        transport without links (zenoh closes one as its last link closes: it lasts milliseconds)."""
+        return cls(token_unseen_s=2.0 * lease_s, holdoff_s=lease_s + 1.0, orphan_s=lease_s)
 
 
 Link = tuple[str, str]   # (src, dst) of a link to the base router
@@ -78,19 +92,33 @@ class LinkGuard:
         self.state = State.DOWN
         self.links: frozenset = frozenset()
         self.unverified_since: float | None = None
+        self.orphaned_since: float | None = None
         self.last_cut = float("-inf")
         self.cut_links: frozenset = frozenset()   # what the last cut shut down: their loss is expected
         self.partial_pending = False               # a partial loss seen during the hold-off
         self.cuts = 0
 
-    def observe(self, now: float, links: Iterable[Link], token: bool) -> Cut | None:
+    def observe(self, now: float, links: Iterable[Link], token: bool, transport: bool = False) -> Cut | None:
+        """``links``: the session's links to the base router; ``token``: its liveliness token seen;
+        ``transport``: the session has a transport to the base router (with or without links)."""
         links = frozenset(links)
         gone = self.links - links - self.cut_links
         kept = self.links & links
         self.links = links
         if not links:
-            self.state, self.unverified_since, self.partial_pending = State.DOWN, None, False
-            return None
+            self.unverified_since, self.partial_pending = None, False
+            if not transport:
+                self.state, self.orphaned_since = State.DOWN, None
+                return None
+            if self.state is not State.ORPHANED:
+                self.state, self.orphaned_since = State.ORPHANED, now
+            if now - self.orphaned_since < self.t.orphan_s:
+                return None
+            self.orphaned_since = now   # asked again only after another orphan_s
+            self.cuts += 1
+            return Cut("orphaned", f"a transport to the base router without any link for {self.t.orphan_s:.1f} s: "
+                                   "zenoh will not reconnect it", reopen=True)
+        self.orphaned_since = None
         if token:
             self.state, self.unverified_since = State.UP, None
         elif self.state is not State.UNVERIFIED:
@@ -171,6 +199,7 @@ class SessionGuard:
         self.guard = LinkGuard(thresholds)
         self._tokens: set[str] = set()
         self._stop = threading.Event()
+        self.lost = threading.Event()   # set once the session must be closed and opened again (orphaned)
 
         def on_token(sample) -> None:   # zenoh's callback thread: only record and return
             (self._tokens.add if sample.kind == zenoh.SampleKind.PUT else self._tokens.discard)(str(sample.key_expr))
@@ -180,22 +209,31 @@ class SessionGuard:
         self._thread.start()
 
     def router_links(self) -> frozenset:
+        return self.look()[0]
+
+    def look(self) -> tuple[frozenset, bool]:
+        """The session's links to the base router, and whether it has a transport to it at all."""
         import zenoh
 
         routers = {str(t.zid) for t in self.session.info.transports() if t.whatami == zenoh.WhatAmI.ROUTER}
-        return frozenset((str(ln.src), str(ln.dst)) for ln in self.session.info.links() if str(ln.zid) in routers)
+        links = frozenset((str(ln.src), str(ln.dst)) for ln in self.session.info.links() if str(ln.zid) in routers)
+        return links, bool(routers)
 
     def _run(self) -> None:
         state = self.guard.state
         while not self._stop.wait(self.PERIOD_S):
             try:
-                links = self.router_links()
+                links, transport = self.look()
             except Exception:   # the session is closing
                 return
-            cut = self.guard.observe(time.monotonic(), links, bool(self._tokens))
+            cut = self.guard.observe(time.monotonic(), links, bool(self._tokens), transport)
             if self.guard.state is not state:
                 self.log.info("link guard: %s -> %s", state.value, self.guard.state.value)
                 state = self.guard.state
+            if cut is not None and cut.reopen:
+                self.log.warning("link guard: the session must be reopened (%s): %s", cut.reason, cut.message)
+                self.lost.set()
+                return
             if cut is not None:
                 n = self.cut(links)
                 self.log.warning("link guard: cut %d link(s) to the base router (%s): %s", n, cut.reason, cut.message)

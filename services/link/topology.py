@@ -131,24 +131,63 @@ def robot_peer_config(cfg, name: str, link_to: str | None = None, through_link: 
     return _finish(conf, cfg)
 
 
-@contextlib.contextmanager
-def service_session(cfg, name: str, log):
-    """Open robot service ``name``'s session (:func:`service_config`); a peer's also gets its link
-    guard (``services/link/guard.py``). Both are closed on exit."""
-    session = zenoh.open(service_config(cfg, name))
-    guard = None
-    try:
+class ServiceSession:
+    """A robot service's open session and its link guard (None for a client)."""
+
+    def __init__(self, cfg, name: str, log):
+        self.session = zenoh.open(service_config(cfg, name))
+        self.guard = None
         if cfg.zenoh.mode == "peer":
             from services.link.guard import SessionGuard, Thresholds
             from shared.wire.protocol import Keys
 
-            guard = SessionGuard(session, Keys(cfg.bus.prefix).alive("base", "router"),
-                                 Thresholds.from_lease(cfg.link.lease_ms / 1000.0), log)
-        yield session
+            try:
+                self.guard = SessionGuard(self.session, Keys(cfg.bus.prefix).alive("base", "router"),
+                                          Thresholds.from_lease(cfg.link.lease_ms / 1000.0), log)
+            except BaseException:
+                self.session.close()
+                raise
+
+    @property
+    def lost(self) -> bool:
+        """The guard found the session unrepairable (a transport without links): reopen it."""
+        return self.guard is not None and self.guard.lost.is_set()
+
+    def close(self) -> None:
+        if self.guard is not None:
+            self.guard.close()
+        self.session.close()
+
+
+@contextlib.contextmanager
+def service_session(cfg, name: str, log):
+    """Open robot service ``name``'s session (:func:`service_config`); a peer's also gets its link
+    guard (``services/link/guard.py``). Both are closed on exit."""
+    opened = ServiceSession(cfg, name, log)
+    try:
+        yield opened.session
     finally:
-        if guard is not None:
-            guard.close()
-        session.close()
+        opened.close()
+
+
+def service_sessions(cfg, name: str, log, stop):
+    """Robot service ``name``'s sessions, one after another, until ``stop`` is set.
+
+    Each is a :class:`ServiceSession`; the service declares what it needs on ``.session`` and runs
+    its loop while ``not stop.is_set() and not opened.lost``, keeping its state (outbox, memory,
+    head, camera position) outside. When the link guard finds the session holding a transport to
+    the base router without links (zenoh 1.10.2 neither reconnects nor drops it; guard.py), the
+    loop ends, the session is closed (with that transport) and a new one opened, which connects and
+    declares everything afresh. The previous session is closed before the next one is yielded."""
+    while not stop.is_set():
+        opened = ServiceSession(cfg, name, log)
+        try:
+            yield opened
+        finally:
+            opened.close()
+        if not opened.lost:
+            return
+        log.warning("reopening the zenoh session (the link guard found it without links to the base router)")
 
 
 def service_config(cfg, name: str) -> zenoh.Config:

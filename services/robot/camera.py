@@ -9,7 +9,7 @@ import numpy as np
 from shared.wire.bus import RateMeter, declare_publisher
 from shared.wire.protocol import Frame, Keys, ProtocolError, decode
 from services.robot.sources import SourceError, frames
-from services.link.topology import service_session
+from services.link.topology import service_sessions
 from services.runtime import StatusReporter, start_service, stop_event
 
 
@@ -43,14 +43,15 @@ def main(cfg, replay_factory=None) -> int:
     if first is None:
         log.error("source %s gave no frame", cam.source)
         return 2
-    with service_session(cfg, "camera", log) as session:
+    meter = RateMeter()
+    seq, img, next_t = 0, first, time.monotonic()
+    for opened in service_sessions(cfg, "camera", log, stop):  # a new session only if the guard asks
+        session = opened.session
         publisher = declare_publisher(session, keys.frame(robot), "frame")
         token = session.liveliness().declare_token(keys.alive(robot, "camera"))
         status = StatusReporter(session, keys, robot, "camera", cfg.runtime.status_period_s)
-        meter = RateMeter()
         log.info("publishing %s at %.1f fps on %s", cam.source, cam.fps, keys.frame(robot))
-        seq, img, next_t = 0, first, time.monotonic()
-        while img is not None and not stop.is_set():
+        while img is not None and not stop.is_set() and not opened.lost:
             if cam.width and cam.height and img.shape[:2] != (cam.height, cam.width):
                 img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
             h, w = img.shape[:2]
@@ -63,6 +64,9 @@ def main(cfg, replay_factory=None) -> int:
             if time.monotonic() - next_t > 1.0:
                 next_t = time.monotonic()  # fell far behind (slow source): do not burst to catch up
             img = next(source, None)
-        log.info("stopped after %d frames", seq)
         token.undeclare()
+        publisher.undeclare()
+        if img is None:
+            break
+    log.info("stopped after %d frames", seq)
     return 0

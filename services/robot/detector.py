@@ -22,7 +22,7 @@ from shared.detection.model import detect, fold_batchnorm, last_layer, load_chec
 from shared.detection.headsync import HeadRejected, apply_head
 from shared.wire.protocol import Detections, HeadUpdate, Keys, ProtocolError, TrainerStatus, decode
 from services.robot.camera import decode_frame
-from services.link.topology import service_session
+from services.link.topology import service_sessions
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
 log = logging.getLogger("detector")
@@ -173,7 +173,9 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
         if sample.kind == zenoh.SampleKind.PUT:
             trainer_up.offer(str(sample.key_expr), b"")
 
-    with service_session(cfg, "detector", log) as session:
+    meter = RateMeter()
+    for opened in service_sessions(cfg, "detector", log, stop):  # a new session only if the guard asks
+        session = opened.session
         subs = [subscribe(session, keys.frame(robot), frames), subscribe(session, keys.head(), heads),
                 subscribe(session, keys.trainer_status(), trainer_status),
                 session.liveliness().declare_subscriber(keys.alive("base", "trainer"), on_token, history=True)]
@@ -183,9 +185,8 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
         timeout = cfg.detector.head_query_timeout_s
         session.get(keys.head(), on_reply, timeout=timeout)
         follower.asked(time.monotonic())
-        meter = RateMeter()
         log.info("model %s; frames of %s; head from %s", core.model_id, keys.frame(robot), keys.head())
-        while not stop.is_set():
+        while not stop.is_set() and not opened.lost:
             now = time.monotonic()
             st = trainer_status.take()
             if st is not None:
@@ -212,6 +213,7 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
                                                 "head_query_errors": query_errors[0],
                                                 "head_reply_bytes": reply_bytes[0]})
         token.undeclare()
+        pub.undeclare()
         for s in subs:
             s.undeclare()
     log.info("stopped at head version %d", core.head_version)

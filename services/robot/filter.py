@@ -27,7 +27,7 @@ from shared.vision.selection import make_selector
 from services.robot.feedback import FeedbackOrder
 from services.robot.outbox import Outbox, PendingScene
 from services.robot.camera import decode_frame
-from services.link.topology import service_session
+from services.link.topology import service_sessions
 from services.runtime import Rejections, StatusReporter, start_service, stop_event
 
 log = logging.getLogger("filter")
@@ -213,7 +213,10 @@ def main(cfg) -> int:
     # the filter must keep scoring (and selecting) frames meanwhile.
     sender, sending = ThreadPoolExecutor(1, thread_name_prefix="scene-sender"), None
     acker, acking = ThreadPoolExecutor(1, thread_name_prefix="feedback-acker"), None  # same reason
-    with service_session(cfg, "filter", log) as session:
+    meter, last_snapshot = RateMeter(), time.monotonic()
+    for opened in service_sessions(cfg, "filter", log, stop):  # a new session only if the guard asks
+        session = opened.session
+        core.base_online = False  # until this session sees the inbox's token
         subs = [subscribe(session, keys.frame(robot), frames),
                 subscribe(session, keys.scene_ack(robot), control),
                 subscribe(session, keys.feedback(robot), control),
@@ -239,9 +242,8 @@ def main(cfg) -> int:
         token = session.liveliness().declare_token(keys.alive(robot, "filter"))
         status = StatusReporter(session, keys, robot, "filter", cfg.runtime.status_period_s)
         scores = declare_publisher(session, keys.score(robot), "score")  # DROP: never blocks the loop
-        meter, last_snapshot = RateMeter(), time.monotonic()
         log_.info("scoring frames of %s (memory N=%d)", keys.frame(robot), scorer.memory.n)
-        while not stop.is_set():
+        while not stop.is_set() and not opened.lost:
             for key, payload in detections.drain():
                 core.on_detections(key, payload)
             for _, sign in base_alive.drain():
@@ -270,8 +272,8 @@ def main(cfg) -> int:
         scores.undeclare()
         for s in subs:
             s.undeclare()
-        sender.shutdown(wait=False, cancel_futures=True)
-        acker.shutdown(wait=False, cancel_futures=True)
+    sender.shutdown(wait=False, cancel_futures=True)
+    acker.shutdown(wait=False, cancel_futures=True)
     log_.info("stopped; %d scenes wait in the outbox", len(outbox))
     outbox.close()
     return 0
