@@ -181,6 +181,7 @@ class LinkSection:
     lease_ms: int
     keep_alive: int
     block_close_ms: int
+    robot_block_ms: int
     connect_retry_ms: int
     seed: int
     loss_pct: float

@@ -17,6 +17,24 @@ from shared.wire.bus import qos_kwargs, zenoh_config
 from shared.config import load_config
 
 
+def run(a, s, end: float, lost) -> None:
+    """Ping or listen on session ``s`` until ``end`` or until ``lost()``."""
+    if a.mode == "ping":
+        pub = s.declare_publisher(a.key, **qos_kwargs(a.qos))
+        n = 0
+        while time.time() < end and not lost():
+            pub.put(repr(time.time()).encode())
+            n += 1
+            time.sleep(1.0 / a.hz)
+        print(f"sent {n}", flush=True)
+    else:
+        with open(a.out, "a", buffering=1) as f:
+            s.declare_subscriber(a.key, lambda smp: f.write(f"{smp.payload.to_bytes().decode()} {time.time()!r}\n"))
+            print("listening", flush=True)
+            while time.time() < end and not lost():
+                time.sleep(0.2)
+
+
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("mode", choices=["ping", "listen"])
@@ -31,32 +49,22 @@ def main() -> int:
     p.add_argument("--out")
     a = p.parse_args()
     cfg = load_config(env=None if a.peer else {})   # a peer takes the world's link settings (bands)
-    if a.peer:   # as a robot service is: a peer with its link guard
+    end = time.time() + a.seconds
+    if a.peer:   # as a robot service is: a peer with its link guard, a new session when it asks
         import logging
+        import threading
 
-        from services.link.topology import service_session
+        from services.link.topology import service_sessions
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s [probe] %(levelname)s %(message)s")
         cfg = cfg.override({("zenoh", "mode"): "peer", ("link", "robot_peers"): a.peers, ("link", "relay_listen"): a.link})
-        opened = service_session(cfg, "probe", logging.getLogger("probe"))
+        for opened in service_sessions(cfg, "probe", logging.getLogger("probe"), threading.Event()):
+            run(a, opened.session, end, lambda: opened.lost)
+            if time.time() >= end:
+                break
     else:
-        opened = zenoh.open(zenoh_config(cfg.zenoh, connect=[a.connect]))
-    with opened as s:
-        end = time.time() + a.seconds
-        if a.mode == "ping":
-            pub = s.declare_publisher(a.key, **qos_kwargs(a.qos))
-            n = 0
-            while time.time() < end:
-                pub.put(repr(time.time()).encode())
-                n += 1
-                time.sleep(1.0 / a.hz)
-            print(f"sent {n}", flush=True)
-        else:
-            with open(a.out, "a", buffering=1) as f:
-                s.declare_subscriber(a.key, lambda smp: f.write(f"{smp.payload.to_bytes().decode()} {time.time()!r}\n"))
-                print("listening", flush=True)
-                while time.time() < end:
-                    time.sleep(0.2)
+        with zenoh.open(zenoh_config(cfg.zenoh, connect=[a.connect])) as s:
+            run(a, s, end, lambda: False)
     return 0
 
 

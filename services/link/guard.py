@@ -1,49 +1,48 @@
-"""A robot peer's link guard: when zenoh's session to the base router may have lost messages it will
-never send again, cut the session's links so that zenoh builds a fresh one (docs/link.md, "The
-link guard").
+"""A robot peer's link guard: when zenoh's session to the base router is in a state zenoh 1.10.2
+does not repair, the service closes the session and opens a new one (docs/link.md, "The link
+guard").
 
-Why: zenoh 1.10.2 keeps a transport alive while any one of its links lives. With one link per
-priority band, a band link that dies (a stall longer than the lease on a lossy link) takes the
-messages queued on it along, declarations among them, and the link zenoh then re-adds joins the
-*same* transport, so nothing is declared again; a transport the far end still holds can likewise
-take a reconnecting peer's new links without declaring anything to it. Seen over the relay with
-30 % loss and 100 ms (chaos scenario 1, relay world, 2026-12-18, before this guard): the filter
-never saw the base inbox's token again, so it held its 200 scenes for good, while verdicts still
-arrived; in a bare repetition (one peer, 60 s of that loss, then a clean link) the base router's
-token stayed gone and the data band delivered nothing while control pings crossed both ways. A
-transport that closes whole is rebuilt with every declaration, as after a blackout, which
-recovered in every run.
+Why: zenoh keeps a transport alive while any one of its links lives. With one link per priority
+band, a band link that dies (a stall longer than the lease on a lossy link) takes the messages
+queued on it along, declarations among them, and the link zenoh then re-adds joins the *same*
+transport, so nothing is declared again. Seen over the relay with 30 % loss and 100 ms (chaos
+scenario 1, relay world, 2026-12-18, before this guard): the filter never saw the base inbox's
+token again, so it held its 200 scenes for good, while verdicts still arrived. A transport can
+also be left with no link at all, which zenoh neither closes nor reconnects (a peer redials an
+endpoint only once its transport has closed): in a clean-clone chaos run (flapping, tun world) the
+filter kept the base's tokens and no link for the two minutes to the test's end. Links re-added to
+a transport the far end has rebuilt can even deliver samples under the wrong key expression (chaos
+scenario 3, tun world, 2026-12-18: feedback arrived as ``scene-ack``, scene acks as
+``detections``).
+
+The first remedy tried cut the session's links (socket shutdown) so that zenoh would rebuild the
+transport whole; in the chaos runs that cut itself left transports without links. A new session is
+what always recovered (a new zenoh id: nothing on either side is reused), so every rule below now
+asks for one. The robot services run their loop once per session, their state outside it
+(:func:`services.link.topology.service_sessions`).
 
 The guard is pure (:meth:`LinkGuard.observe` gets what the session shows and the clock; it answers
-with a :class:`Cut` or nothing); :class:`SessionGuard` feeds it from a session every 0.1 s and
-carries out a cut by shutting down the TCP sockets of the session's links to the base router
-(their far ends see the close at once; zenoh drops the transport and reconnects every endpoint).
+with a :class:`Reopen` or nothing, and after one answers nothing more); :class:`SessionGuard` feeds
+it from a session every 0.1 s and sets :attr:`SessionGuard.lost`.
 
 ========================  ==========================================================================
 state                     the session shows
 ========================  ==========================================================================
-``down``                  no link to the base router (the link is down; nothing to repair)
+``down``                  no transport to the base router (the link is down; nothing to repair)
 ``orphaned``              a transport to the base router, but no link in it
 ``unverified``            links to the base router, but not its liveliness token
                           (``{prefix}/alive/base/router``) since they came up or it vanished
 ``up``                    links to the base router and its token
 ========================  ==========================================================================
 
-It cuts (first match), never twice within ``holdoff_s``:
+It asks for a reopen (first match):
 
 1. ``partial-loss``: a link to the base router vanished while another link of it stayed: the
    transport lived on without what the dead link carried;
-2. ``token-unseen``: ``unverified`` for ``token_unseen_s``: a fresh transport brings the base
+2. ``orphaned`` for ``orphan_s``: zenoh closes a transport within milliseconds of its last link, so
+   one that stays without links will not come back;
+3. ``token-unseen``: ``unverified`` for ``token_unseen_s``: a fresh transport brings the base
    router's token within a round trip or two; without it, declarations were lost.
-
-and it asks for the session to be **reopened** (``orphaned``, :attr:`Cut.reopen`) when the session
-has kept a transport to the base router without any link for ``orphan_s``. zenoh 1.10.2 closes a
-transport when its last link closes, but one clean-clone chaos run (flapping, tun world,
-2026-12-18) left the filter's session with the base router's transport and its declarations and no
-link for two minutes: zenoh neither reconnected (a peer dials an endpoint again only once its
-transport closed) nor dropped the base's tokens. There is no socket left to cut and the Python API
-cannot close one transport, so the service closes its session and opens a new one (the robot
-services run their loop per session: :func:`services.link.topology.service_sessions`).
 """
 from __future__ import annotations
 
@@ -52,7 +51,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Iterable
 
 
 class State(enum.Enum):
@@ -63,24 +62,21 @@ class State(enum.Enum):
 
 
 @dataclass(frozen=True)
-class Cut:
-    reason: str      # partial-loss | token-unseen | orphaned
+class Reopen:
+    reason: str      # partial-loss | orphaned | token-unseen
     message: str
-    reopen: bool = False   # no socket to cut: the session itself must be closed and opened again
 
 
 @dataclass(frozen=True)
 class Thresholds:
     token_unseen_s: float
-    holdoff_s: float
     orphan_s: float
 
     @classmethod
     def from_lease(cls, lease_s: float) -> "Thresholds":
-        """Two leases for the token (what the former robot router's watchdog waited), one lease +
-        1 s between cuts (the far end's old transport has expired by then), one lease for a
-        transport without links (zenoh closes one as its last link closes: it lasts milliseconds)."""
-        return cls(token_unseen_s=2.0 * lease_s, holdoff_s=lease_s + 1.0, orphan_s=lease_s)
+        """Two leases for the token (what the former robot router's watchdog waited); half a second
+        for a transport without links (a closing one lasts milliseconds, looked at every 0.1 s)."""
+        return cls(token_unseen_s=2.0 * lease_s, orphan_s=min(0.5, lease_s))
 
 
 Link = tuple[str, str]   # (src, dst) of a link to the base router
@@ -91,55 +87,39 @@ class LinkGuard:
         self.t = thresholds
         self.state = State.DOWN
         self.links: frozenset = frozenset()
-        self.unverified_since: float | None = None
-        self.orphaned_since: float | None = None
-        self.last_cut = float("-inf")
-        self.cut_links: frozenset = frozenset()   # what the last cut shut down: their loss is expected
-        self.partial_pending = False               # a partial loss seen during the hold-off
-        self.cuts = 0
+        self.since: float | None = None   # when the state (orphaned, unverified) began
+        self.verdict: Reopen | None = None
 
-    def observe(self, now: float, links: Iterable[Link], token: bool, transport: bool = False) -> Cut | None:
+    def _enter(self, state: State, now: float) -> None:
+        if self.state is not state:
+            self.state, self.since = state, now
+
+    def observe(self, now: float, links: Iterable[Link], token: bool, transport: bool = False) -> Reopen | None:
         """``links``: the session's links to the base router; ``token``: its liveliness token seen;
         ``transport``: the session has a transport to the base router (with or without links)."""
+        if self.verdict is not None:   # the session is being replaced: nothing more to say
+            return None
         links = frozenset(links)
-        gone = self.links - links - self.cut_links
-        kept = self.links & links
+        gone, kept = self.links - links, self.links & links
         self.links = links
         if not links:
-            self.unverified_since, self.partial_pending = None, False
-            if not transport:
-                self.state, self.orphaned_since = State.DOWN, None
-                return None
-            if self.state is not State.ORPHANED:
-                self.state, self.orphaned_since = State.ORPHANED, now
-            if now - self.orphaned_since < self.t.orphan_s:
-                return None
-            self.orphaned_since = now   # asked again only after another orphan_s
-            self.cuts += 1
-            return Cut("orphaned", f"a transport to the base router without any link for {self.t.orphan_s:.1f} s: "
-                                   "zenoh will not reconnect it", reopen=True)
-        self.orphaned_since = None
-        if token:
-            self.state, self.unverified_since = State.UP, None
-        elif self.state is not State.UNVERIFIED:
-            self.state, self.unverified_since = State.UNVERIFIED, now
-        if gone and kept:
-            self.partial_pending = True
-        if now - self.last_cut < self.t.holdoff_s:
+            self._enter(State.ORPHANED if transport else State.DOWN, now)
+            if self.state is State.ORPHANED and now - self.since >= self.t.orphan_s:
+                return self._reopen("orphaned", f"a transport to the base router without any link for "
+                                                f"{now - self.since:.1f} s: zenoh neither closes nor reconnects it")
             return None
-        if self.partial_pending:
-            return self._cut(now, "partial-loss", "a link to the base router closed while another stayed: "
-                                                  "what the closed one carried is lost")
-        if self.state is State.UNVERIFIED and now - self.unverified_since >= self.t.token_unseen_s:
-            return self._cut(now, "token-unseen", f"linked to the base router for {now - self.unverified_since:.1f} s "
-                                                  "without its liveliness token: declarations were lost")
+        self._enter(State.UP if token else State.UNVERIFIED, now)
+        if gone and kept:
+            return self._reopen("partial-loss", "a link to the base router closed while another stayed: "
+                                                "what the closed one carried is lost")
+        if self.state is State.UNVERIFIED and now - self.since >= self.t.token_unseen_s:
+            return self._reopen("token-unseen", f"linked to the base router for {now - self.since:.1f} s "
+                                                "without its liveliness token: declarations were lost")
         return None
 
-    def _cut(self, now: float, reason: str, message: str) -> Cut:
-        self.last_cut, self.cut_links, self.cuts = now, self.links, self.cuts + 1
-        self.partial_pending = False
-        self.unverified_since = now   # the new transport gets its own token_unseen_s
-        return Cut(reason, message)
+    def _reopen(self, reason: str, message: str) -> Reopen:
+        self.verdict = Reopen(reason, message)
+        return self.verdict
 
 
 def _addr(locator: str) -> tuple[str, int]:
@@ -187,19 +167,19 @@ def shutdown_sockets(links: Iterable[Link]) -> int:
 
 
 class SessionGuard:
-    """Runs a :class:`LinkGuard` on ``session`` (a robot peer) in a thread until :meth:`close`."""
+    """Runs a :class:`LinkGuard` on ``session`` (a robot peer) in a thread until :meth:`close`;
+    :attr:`lost` is set once it asks for a reopen."""
 
     PERIOD_S = 0.1
 
-    def __init__(self, session, router_token: str, thresholds: Thresholds, log: logging.Logger,
-                 cut: Callable[[Iterable[Link]], int] = shutdown_sockets):
+    def __init__(self, session, router_token: str, thresholds: Thresholds, log: logging.Logger):
         import zenoh
 
-        self.session, self.log, self.cut = session, log, cut
+        self.session, self.log = session, log
         self.guard = LinkGuard(thresholds)
         self._tokens: set[str] = set()
         self._stop = threading.Event()
-        self.lost = threading.Event()   # set once the session must be closed and opened again (orphaned)
+        self.lost = threading.Event()
 
         def on_token(sample) -> None:   # zenoh's callback thread: only record and return
             (self._tokens.add if sample.kind == zenoh.SampleKind.PUT else self._tokens.discard)(str(sample.key_expr))
@@ -226,22 +206,26 @@ class SessionGuard:
                 links, transport = self.look()
             except Exception:   # the session is closing
                 return
-            cut = self.guard.observe(time.monotonic(), links, bool(self._tokens), transport)
+            verdict = self.guard.observe(time.monotonic(), links, bool(self._tokens), transport)
             if self.guard.state is not state:
                 self.log.info("link guard: %s -> %s", state.value, self.guard.state.value)
                 state = self.guard.state
-            if cut is not None and cut.reopen:
-                self.log.warning("link guard: the session must be reopened (%s): %s", cut.reason, cut.message)
+            if verdict is not None:
+                self.log.warning("link guard: the session must be reopened (%s): %s", verdict.reason, verdict.message)
                 self.lost.set()
                 return
-            if cut is not None:
-                n = self.cut(links)
-                self.log.warning("link guard: cut %d link(s) to the base router (%s): %s", n, cut.reason, cut.message)
 
     def close(self) -> None:
+        """Stop looking; when the guard asked for a reopen, also shut the session's sockets to the
+        base router down, so that closing the session waits for nothing on a dead link."""
         self._stop.set()
         self._thread.join(1.0)
         try:
             self._sub.undeclare()
         except Exception:
             pass
+        if self.lost.is_set():
+            try:
+                shutdown_sockets(self.look()[0])
+            except Exception:
+                pass

@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import time
 from typing import Sequence
 
 import zenoh
@@ -73,15 +74,17 @@ def _link_zenoh(cfg) -> ZenohSection:
                                connect_retry_ms=link.connect_retry_ms)
 
 
-def _finish(conf: zenoh.Config, cfg) -> zenoh.Config:
+def _finish(conf: zenoh.Config, cfg, block_ms: int | None = None) -> zenoh.Config:
     link = cfg.link
     # One TCP connection per priority band is several links of one session; admit them (+1 spare
     # for a reconnect that overlaps the old link's lease).
     conf.insert_json5("transport/unicast/max_links", str(max(1, len(link.priority_bands)) + 1))
-    # A blocked (reliable) message waits this long for room before zenoh closes the transport; on a
-    # slow link a scene can wait several seconds behind others, and closing would only lose more.
+    # A blocked (reliable) message waits this long for room, then zenoh drops it (the setting's name
+    # says close; zenoh 1.10.2's pipeline drops). While it waits it holds its priority queue, and
+    # closing a link or the session takes every queue first (docs/link.md, "Known gaps"), so the
+    # robot peers wait briefly (link.robot_block_ms) and the base router long (link.block_close_ms).
     conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
-                      str(int(link.block_close_ms) * 1000))
+                      str(int(link.block_close_ms if block_ms is None else block_ms) * 1000))
     if link.tls:
         for key, name in (("root_ca_certificate", "tls_ca"), ("listen_certificate", "tls_cert"),
                           ("listen_private_key", "tls_key"), ("connect_certificate", "tls_cert"),
@@ -128,7 +131,7 @@ def robot_peer_config(cfg, name: str, link_to: str | None = None, through_link: 
     # Only the endpoints given: gossip would have the base router tell one robot's peers about every
     # other robot's peers (robot-local addresses among them), and they would dial them.
     conf.insert_json5("scouting/gossip/enabled", "false")
-    return _finish(conf, cfg)
+    return _finish(conf, cfg, block_ms=link.robot_block_ms)
 
 
 class ServiceSession:
@@ -150,12 +153,12 @@ class ServiceSession:
 
     @property
     def lost(self) -> bool:
-        """The guard found the session unrepairable (a transport without links): reopen it."""
+        """The guard asked for this session to be replaced by a new one."""
         return self.guard is not None and self.guard.lost.is_set()
 
     def close(self) -> None:
         if self.guard is not None:
-            self.guard.close()
+            self.guard.close()   # after a reopen verdict it also shuts the dead links' sockets
         self.session.close()
 
 
@@ -175,19 +178,21 @@ def service_sessions(cfg, name: str, log, stop):
 
     Each is a :class:`ServiceSession`; the service declares what it needs on ``.session`` and runs
     its loop while ``not stop.is_set() and not opened.lost``, keeping its state (outbox, memory,
-    head, camera position) outside. When the link guard finds the session holding a transport to
-    the base router without links (zenoh 1.10.2 neither reconnects nor drops it; guard.py), the
-    loop ends, the session is closed (with that transport) and a new one opened, which connects and
-    declares everything afresh. The previous session is closed before the next one is yielded."""
+    head, camera position) outside. When the link guard finds the session in a state zenoh 1.10.2
+    does not repair (a band link lost alone, a transport without links, links without the base
+    router's token; guard.py), the loop ends, the session is closed (with that transport) and a new one opened, which connects and
+    declares everything afresh (a new zenoh id: nothing on either side is reused). The previous
+    session is closed before the next one is yielded; a service need not undeclare on a lost one."""
     while not stop.is_set():
         opened = ServiceSession(cfg, name, log)
         try:
             yield opened
         finally:
+            t0 = time.monotonic()
             opened.close()
         if not opened.lost:
             return
-        log.warning("reopening the zenoh session (the link guard found it without links to the base router)")
+        log.warning("reopening the zenoh session (the old one closed in %.1f s)", time.monotonic() - t0)
 
 
 def service_config(cfg, name: str) -> zenoh.Config:

@@ -64,8 +64,9 @@ def main(cfg, replay_factory=None) -> int:
             if time.monotonic() - next_t > 1.0:
                 next_t = time.monotonic()  # fell far behind (slow source): do not burst to catch up
             img = next(source, None)
-        token.undeclare()
-        publisher.undeclare()
+        if not opened.lost:   # a lost session is closed whole; undeclaring could wait on a dead link
+            token.undeclare()
+            publisher.undeclare()
         if img is None:
             break
     log.info("stopped after %d frames", seq)

@@ -212,10 +212,11 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
                                                 "head_announced": follower.announced, "head_queries": follower.queries,
                                                 "head_query_errors": query_errors[0],
                                                 "head_reply_bytes": reply_bytes[0]})
-        token.undeclare()
-        pub.undeclare()
-        for s in subs:
-            s.undeclare()
+        if not opened.lost:   # a lost session is closed whole; undeclaring could wait on a dead link
+            token.undeclare()
+            pub.undeclare()
+            for s in subs:
+                s.undeclare()
     log.info("stopped at head version %d", core.head_version)
     return 0
 

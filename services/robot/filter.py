@@ -268,10 +268,11 @@ def main(cfg) -> int:
                 core.save_memory()
                 last_snapshot = time.monotonic()
         core.save_memory()
-        token.undeclare()
-        scores.undeclare()
-        for s in subs:
-            s.undeclare()
+        if not opened.lost:   # a lost session is closed whole; undeclaring could wait on a dead link
+            token.undeclare()
+            scores.undeclare()
+            for s in subs:
+                s.undeclare()
     sender.shutdown(wait=False, cancel_futures=True)
     acker.shutdown(wait=False, cancel_futures=True)
     log_.info("stopped; %d scenes wait in the outbox", len(outbox))
