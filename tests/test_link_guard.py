@@ -11,13 +11,13 @@ import pytest
 from services.link.guard import LinkGuard, Reopen, SessionGuard, State, Thresholds, _addr, shutdown_sockets
 from services.link import topology
 
-T = Thresholds(token_unseen_s=6.0, orphan_s=0.5)
+T = Thresholds(token_unseen_s=6.0, orphan_s=0.5, partial_s=3.0)
 A, B = ("tcp/127.0.0.1:5001", "tcp/127.0.0.1:7448?prio=0-3"), ("tcp/127.0.0.1:5002", "tcp/127.0.0.1:7448?prio=4-7")
 A2, B2 = ("tcp/127.0.0.1:5003", A[1]), ("tcp/127.0.0.1:5004", B[1])
 
 
 def test_thresholds_follow_the_lease():
-    assert Thresholds.from_lease(3.0) == Thresholds(token_unseen_s=6.0, orphan_s=0.5)
+    assert Thresholds.from_lease(3.0) == Thresholds(token_unseen_s=6.0, orphan_s=0.5, partial_s=3.0)
     assert Thresholds.from_lease(0.2).orphan_s == 0.2
 
 
@@ -53,13 +53,26 @@ def test_a_token_that_vanishes_while_the_links_stay_is_a_reopen_too():
     assert g.observe(16.0, [A, B], False, True).reason == "token-unseen"
 
 
-def test_a_band_link_lost_while_the_other_stays_is_a_reopen_at_once():
+def test_a_band_link_lost_while_the_other_stays_is_a_reopen_after_partial_s():
     g = LinkGuard(T)
     g.observe(0.0, [A, B], True, True)
-    assert g.observe(1.0, [A], True, True).reason == "partial-loss"   # B closed, A lived on
+    assert g.observe(1.0, [A], True, True) is None                    # B closed, A lived on
+    assert g.observe(3.9, [A], True, True) is None
+    assert g.observe(4.0, [A], True, True).reason == "partial-loss"
     g2 = LinkGuard(T)
     g2.observe(0.0, [A, B], True, True)
-    assert g2.observe(1.0, [A, B2], True, True).reason == "partial-loss"   # B replaced within one look
+    assert g2.observe(1.0, [A, B2], True, True) is None                # B replaced within one look ...
+    assert g2.observe(4.0, [A, B2], True, True).reason == "partial-loss"   # ... into the same transport
+
+
+def test_a_partial_loss_as_the_whole_link_goes_down_is_no_reopen():
+    """A blackout: the band links' leases run out one after the other and zenoh closes the transport."""
+    g = LinkGuard(T)
+    g.observe(0.0, [A, B], True, True)
+    assert g.observe(1.0, [A], True, True) is None
+    assert g.observe(1.5, [], False, False) is None and g.state is State.DOWN
+    assert g.observe(9.0, [A2, B2], True, True) is None
+    assert g.observe(20.0, [A2, B2], True, True) is None and g.verdict is None
 
 
 def test_a_whole_new_transport_is_not_a_partial_loss():
@@ -97,7 +110,8 @@ def test_a_transport_that_closes_or_gets_links_again_is_no_orphan():
 def test_after_a_verdict_the_guard_says_nothing_more():
     g = LinkGuard(T)
     g.observe(0.0, [A, B], True, True)
-    assert g.observe(1.0, [A], True, True).reason == "partial-loss"
+    g.observe(1.0, [A], True, True)
+    assert g.observe(4.0, [A], True, True).reason == "partial-loss"
     assert g.observe(2.0, [], True, True) is None and g.observe(9.0, [], True, True) is None
     assert g.verdict.reason == "partial-loss"
 
@@ -204,7 +218,7 @@ def test_a_band_link_lost_alone_gives_a_new_session_that_routes_both_ways():
                 links = sorted(guard.router_links())
                 assert shutdown_sockets(links[:1]) == 1
                 t_cut[0] = time.time()
-                assert opened.guard.lost.wait(5), guard.guard.state
+                assert opened.guard.lost.wait(5 + T.partial_s), guard.guard.state
                 assert guard.guard.verdict.reason == "partial-loss"
                 continue
             while not stop.is_set():   # the second session: puts must cross both ways again

@@ -37,8 +37,10 @@ state                     the session shows
 
 It asks for a reopen (first match):
 
-1. ``partial-loss``: a link to the base router vanished while another link of it stayed: the
-   transport lived on without what the dead link carried;
+1. ``partial-loss``: a link to the base router vanished while another link of it stayed, and
+   ``partial_s`` later the transport still lives (with those links, or the lost one re-added): it
+   lived on without what the dead link carried. (When the whole link goes down, the other links'
+   leases run out too and zenoh closes the transport itself: nothing to repair.)
 2. ``orphaned`` for ``orphan_s``: zenoh closes a transport within milliseconds of its last link, so
    one that stays without links will not come back;
 3. ``token-unseen``: ``unverified`` for ``token_unseen_s``: a fresh transport brings the base
@@ -71,12 +73,14 @@ class Reopen:
 class Thresholds:
     token_unseen_s: float
     orphan_s: float
+    partial_s: float
 
     @classmethod
     def from_lease(cls, lease_s: float) -> "Thresholds":
         """Two leases for the token (what the former robot router's watchdog waited); half a second
-        for a transport without links (a closing one lasts milliseconds, looked at every 0.1 s)."""
-        return cls(token_unseen_s=2.0 * lease_s, orphan_s=min(0.5, lease_s))
+        for a transport without links (a closing one lasts milliseconds, looked at every 0.1 s); a
+        lease after a partial loss (the other links' leases have run out by then if the link is down)."""
+        return cls(token_unseen_s=2.0 * lease_s, orphan_s=min(0.5, lease_s), partial_s=lease_s)
 
 
 Link = tuple[str, str]   # (src, dst) of a link to the base router
@@ -88,6 +92,8 @@ class LinkGuard:
         self.state = State.DOWN
         self.links: frozenset = frozenset()
         self.since: float | None = None   # when the state (orphaned, unverified) began
+        self.partial_since: float | None = None   # a link lost while others stayed ...
+        self.partial_kept: frozenset = frozenset()   # ... and the ones that stayed
         self.verdict: Reopen | None = None
 
     def _enter(self, state: State, now: float) -> None:
@@ -103,15 +109,20 @@ class LinkGuard:
         gone, kept = self.links - links, self.links & links
         self.links = links
         if not links:
+            self.partial_since = None   # the transport closes (down) or is replaced (orphaned, below)
             self._enter(State.ORPHANED if transport else State.DOWN, now)
             if self.state is State.ORPHANED and now - self.since >= self.t.orphan_s:
                 return self._reopen("orphaned", f"a transport to the base router without any link for "
                                                 f"{now - self.since:.1f} s: zenoh neither closes nor reconnects it")
             return None
         self._enter(State.UP if token else State.UNVERIFIED, now)
-        if gone and kept:
-            return self._reopen("partial-loss", "a link to the base router closed while another stayed: "
-                                                "what the closed one carried is lost")
+        if gone and kept and self.partial_since is None:
+            self.partial_since, self.partial_kept = now, kept
+        if self.partial_since is not None and not (links & self.partial_kept):
+            self.partial_since = None   # none of the links that stayed is left: a whole new transport
+        if self.partial_since is not None and now - self.partial_since >= self.t.partial_s:
+            return self._reopen("partial-loss", f"a link to the base router closed {now - self.partial_since:.1f} s ago "
+                                                "while another stayed: what the closed one carried is lost")
         if self.state is State.UNVERIFIED and now - self.since >= self.t.token_unseen_s:
             return self._reopen("token-unseen", f"linked to the base router for {now - self.since:.1f} s "
                                                 "without its liveliness token: declarations were lost")
@@ -129,11 +140,14 @@ def _addr(locator: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
-def shutdown_sockets(links: Iterable[Link]) -> int:
+def shutdown_sockets(links: Iterable[Link], abort: bool = False) -> int:
     """Shut down (both ways) every TCP socket of this process whose local and remote addresses are a
-    link's src and dst; how many. zenoh's reader then sees the close and drops the link."""
+    link's src and dst; how many. zenoh's reader then sees the close and drops the link. ``abort``:
+    first SO_LINGER 0, so that closing the socket later sends a RST at once instead of waiting for
+    a peer that is gone to take the unsent bytes."""
     import os
     import socket
+    import struct
 
     wanted = set()
     for src, dst in links:
@@ -157,6 +171,8 @@ def shutdown_sockets(links: Iterable[Link]) -> int:
             if s.family in (socket.AF_INET, socket.AF_INET6) and s.type == socket.SOCK_STREAM:
                 here, there = s.getsockname()[:2], s.getpeername()[:2]
                 if (tuple(here), tuple(there)) in wanted:
+                    if abort:
+                        s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
                     s.shutdown(socket.SHUT_RDWR)
                     n += 1
         except OSError:
@@ -226,6 +242,6 @@ class SessionGuard:
             pass
         if self.lost.is_set():
             try:
-                shutdown_sockets(self.look()[0])
+                shutdown_sockets(self.look()[0], abort=True)
             except Exception:
                 pass
