@@ -172,8 +172,46 @@ def test_service_sessions_reopen_only_when_lost(monkeypatch):
     seen = [o.n for o in topology.service_sessions(None, "filter", logging.getLogger("t"), stop)]
     assert seen == [0, 1, 2]
     assert events == [("open", 0), ("close", 0), ("open", 1), ("close", 1), ("open", 2), ("close", 2)]
+    events.clear()
+    stop.set()   # stopping: the lost session is closed and none opened after it
+    assert [o.n for o in topology.service_sessions(None, "filter", logging.getLogger("t"), stop)] == [0]
+    assert events == [("open", 0), ("close", 0)]
+
+
+def test_a_reopen_that_fails_is_retried_and_a_failed_close_is_survived(monkeypatch, caplog):
+    """Chaos scenario 1 [tun], clean-clone run on 98501c0: zenoh gave a lost session's close up
+    ("close operation timed out") and the exception ended the filter. Now the close's error is
+    logged, and a new session that cannot open yet (the old one may hold the listening port) is
+    retried until it opens or the service stops."""
+    opens = []
+
+    class Session:
+        def close(self):
+            raise RuntimeError("close operation timed out!")
+
+    def fake_open(conf):
+        opens.append(conf)
+        if len(opens) in (2, 3):
+            raise RuntimeError("Address already in use")
+        return Session()
+
+    monkeypatch.setattr(topology.zenoh, "open", fake_open)
+    monkeypatch.setattr(topology, "service_config", lambda cfg, name: name)
+    cfg = type("Cfg", (), {"zenoh": type("Z", (), {"mode": "client"})()})()
+    stop = threading.Event()
+    log = logging.getLogger("t-reopen")
+    gen = topology.service_sessions(cfg, "filter", log, stop)
+    first = next(gen)
+    first.guard = type("G", (), {"lost": threading.Event(), "close": lambda self: None})()
+    first.guard.lost.set()                       # the guard asks for a new session
+    monkeypatch.setattr(topology, "REOPEN_RETRY_S", 0.01)
+    with caplog.at_level(logging.INFO, "t-reopen"):
+        second = next(gen)                       # the close raised; two opens failed; the fourth opened
+    assert len(opens) == 4 and isinstance(second.session, Session) and not second.lost
+    text = caplog.text
+    assert "closing the zenoh session failed" in text and "retrying every" in text and "after 2 failed tries" in text
     stop.set()
-    assert list(topology.service_sessions(None, "filter", logging.getLogger("t"), stop)) == []
+    assert list(gen) == []
 
 
 def test_addresses_of_locators():

@@ -19,8 +19,9 @@ stuck in one direction (docs/link.md, "The alternatives the issue named": 12-19 
 an early reset, whatever the settings); peers of the base router recovered in 60 of 60 runs with
 nothing watching them. The lease is short (``link.lease_ms``) so a dead link is noticed in
 seconds, and each peer retries every ``link.connect_retry_ms``. Each peer's session also runs a
-link guard (``services/link/guard.py``): under heavy loss one band link can die while zenoh keeps
-the transport, and what it carried is lost for good unless the transport is rebuilt whole.
+link guard (``services/link/guard.py``): zenoh leaves some states unrepaired (a band link lost
+alone under heavy loss, a transport left without links), and the service then replaces its session
+with a new one (:func:`service_sessions`).
 
 This module only builds configurations; the base router is ``airint link router``.
 """
@@ -138,6 +139,7 @@ class ServiceSession:
     """A robot service's open session and its link guard (None for a client)."""
 
     def __init__(self, cfg, name: str, log):
+        self.log = log
         self.session = zenoh.open(service_config(cfg, name))
         self.guard = None
         if cfg.zenoh.mode == "peer":
@@ -159,7 +161,10 @@ class ServiceSession:
     def close(self) -> None:
         if self.guard is not None:
             self.guard.close()   # after a reopen verdict it also shuts the dead links' sockets
-        self.session.close()
+        try:
+            self.session.close()
+        except Exception as e:   # zenoh gives a close up after its timeout ("close operation timed out")
+            self.log.warning("closing the zenoh session failed (%s); going on", e)
 
 
 @contextlib.contextmanager
@@ -180,19 +185,44 @@ def service_sessions(cfg, name: str, log, stop):
     its loop while ``not stop.is_set() and not opened.lost``, keeping its state (outbox, memory,
     head, camera position) outside. When the link guard finds the session in a state zenoh 1.10.2
     does not repair (a band link lost alone, a transport without links, links without the base
-    router's token; guard.py), the loop ends, the session is closed (with that transport) and a new one opened, which connects and
-    declares everything afresh (a new zenoh id: nothing on either side is reused). The previous
+    router's token; guard.py), the loop ends, the session is closed (with that transport) and a
+    new one opened, which connects and declares everything afresh (a new zenoh id: nothing on either side is reused). The previous
     session is closed before the next one is yielded; a service need not undeclare on a lost one."""
-    while not stop.is_set():
-        opened = ServiceSession(cfg, name, log)
+    opened = ServiceSession(cfg, name, log)   # a first open that fails is the caller's error
+    while True:
         try:
             yield opened
         finally:
             t0 = time.monotonic()
             opened.close()
-        if not opened.lost:
+        if not opened.lost or stop.is_set():
             return
         log.warning("reopening the zenoh session (the old one closed in %.1f s)", time.monotonic() - t0)
+        opened = _reopen(cfg, name, log, stop)
+        if opened is None:
+            return
+
+
+REOPEN_RETRY_S = 0.5
+
+
+def _reopen(cfg, name: str, log, stop) -> "ServiceSession | None":
+    """A new session, retried every ``REOPEN_RETRY_S`` until one opens (None once ``stop`` is set):
+    an old session whose close timed out may hold the service's listening port a while longer."""
+    retry_s, failures = REOPEN_RETRY_S, 0
+    while not stop.is_set():
+        try:
+            opened = ServiceSession(cfg, name, log)
+        except Exception as e:
+            failures += 1
+            if failures == 1:
+                log.warning("opening a new zenoh session failed (%s); retrying every %.1f s", e, retry_s)
+            stop.wait(retry_s)
+            continue
+        if failures:
+            log.info("a new zenoh session opened after %d failed tries", failures)
+        return opened
+    return None
 
 
 def service_config(cfg, name: str) -> zenoh.Config:
