@@ -127,3 +127,55 @@ def test_same_object_boxes_the_annotated_stingray_again_and_lower_thresholds_box
     assert all(lo >= hi for lo, hi in zip(at["0.1"], at["0.5"]))  # a lower threshold boxes no less
     later_hit, move_hit = at["0.1"][:2]
     assert later_hit > 0 and move_hit == 1.0  # the annotated stingray is boxed again in its own move
+
+
+def test_crop_embedder_cuts_the_box_with_its_context_clamped_to_the_photo():
+    import cv2
+    import numpy as np
+    import torch
+
+    from research.probe_crop_reembed import MEAN, STD, CropEmbedder
+
+    rng = np.random.default_rng(0)
+    bgr = rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    emb = CropEmbedder(torch.nn.Identity(), size=32, context=0.1)
+    # 20x10 box: 10 % context is 2 px left/right and 1 px up/down; the second box leaves the photo
+    # (30x20: 3 and 2 px, cut at its right and bottom edges)
+    crops = emb.crops_of(bgr, np.array([[30, 20, 50, 30], [70, 50, 100, 70]], np.float32))
+    rgb = bgr[:, :, ::-1]
+    want0 = cv2.resize(np.ascontiguousarray(rgb[19:31, 28:52]), (32, 32), interpolation=cv2.INTER_LINEAR)
+    want1 = cv2.resize(np.ascontiguousarray(rgb[48:60, 67:80]), (32, 32), interpolation=cv2.INTER_LINEAR)
+    for got, want in zip(crops, (want0, want1)):
+        assert np.allclose(got, (want / 255.0 - MEAN) / STD, atol=1e-5)
+    # the embedding is the average over the map, in crop order, batched or not
+    e = emb(bgr, np.array([[30, 20, 50, 30], [0, 0, 80, 60]], np.float32))
+    assert e.shape == (2, 3) and emb.crops == 2
+    assert torch.allclose(e[0], torch.from_numpy(crops[0]).permute(2, 0, 1).mean((1, 2)), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_crop_reembed_reports_every_kind_and_a_full_cascade_equals_all_proposals(tmp_path, capsys):
+    from research import probe_crop_reembed
+
+    out_json = tmp_path / "crop.json"
+    # penguin, a base class, is the control (the last layer knows it); puffin is novel. A cascade as
+    # long as the proposal list re-scores every proposal: the same AP as scoring them all.
+    argv = probe_args("--novel", "penguin,puffin", "--max-eval-images", 6, "--seeds", 1, "--shots", 1,
+                      "--top", 20, "--cascade", 10000, "--crop-size", 64, "--json", out_json)
+    assert probe_crop_reembed.main(argv) == 0
+    rows = table(capsys.readouterr().out)
+    kinds = ["last_layer", "crop", "last_layer+crop"]
+    assert [(r["representation"], r["proposals"]) for r in rows] == (
+        [(k, p) for k in kinds for p in ("all", "the RPN's best 20")]
+        + [(k, "the last layer's best 10000") for k in kinds[1:]])
+    saved = json.loads(out_json.read_text())
+    assert saved["command"] == "python -m research.probe_crop_reembed " + " ".join(argv)
+    assert saved["eval_images"] == 6 and saved["ms_per_crop"] > 0
+    runs = {(r["kind"], r["top"], r["cascade"]): r for r in saved["runs"]}
+    for k in kinds[1:]:
+        assert runs[(k, 0, True)]["AP50"] == pytest.approx(runs[(k, 0, False)]["AP50"], abs=1e-6)
+    for r in saved["runs"]:
+        assert 0 <= r["AP50"] <= 100
+        for c in ("penguin", "puffin"):
+            assert 0 <= r["images"][c]["hit"] <= r["images"][c]["ceiling"] <= 1
+    assert runs[("last_layer", 0, False)]["per_class_AP50"]["penguin"] > 0
