@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import statistics
 import threading
 import time
@@ -14,6 +15,7 @@ from services.link.emulator import LinkSettings
 from services.link import topology
 from services.link.control import LinkControl, serve_control
 from services.link.relay import Relay
+from services.link.router import LinkChecks
 from shared.wire.protocol import Keys
 from tests.procs import free_port
 
@@ -79,6 +81,7 @@ class PeerLink:
         self.base = zenoh.open(topology.base_router_config(base_cfg, [self.base_endpoint], f"127.0.0.1:{self.link_port}"))
         # what the base router process shows (services/link/router.py); the robot peers' guard looks for it
         self.token = self.base.liveliness().declare_token(Keys(base_cfg.bus.prefix).alive("base", "router"))
+        self.checks = LinkChecks(self.base, Keys(base_cfg.bus.prefix), logging.getLogger("base-router"))
         self.relay = RelayThread(("127.0.0.1", self.link_port), settings)
         peers = [f"{n}=tcp/127.0.0.1:{free_port()}" for n in ("camera", "filter")]
         self.robot_cfg = link_cfg(priority_bands=list(bands), relay_listen=self.relay.endpoint, robot_peers=peers,

@@ -17,8 +17,43 @@ A2, B2 = ("tcp/127.0.0.1:5003", A[1]), ("tcp/127.0.0.1:5004", B[1])
 
 
 def test_thresholds_follow_the_lease():
-    assert Thresholds.from_lease(3.0) == Thresholds(token_unseen_s=6.0, orphan_s=0.5, partial_s=3.0)
+    assert Thresholds.from_lease(3.0) == Thresholds(token_unseen_s=6.0, orphan_s=0.5, partial_s=3.0,
+                                                    check_after_s=3.0, check_period_s=15.0, check_misses=2)
     assert Thresholds.from_lease(0.2).orphan_s == 0.2
+
+
+def test_the_routers_check_is_due_a_while_after_the_links_change_then_periodically():
+    g = LinkGuard(T)
+    g.observe(0.0, [A, B], False, True)
+    assert not g.check_due(5.0)                          # unverified: token-unseen's business
+    g.observe(1.0, [A, B], True, True)
+    assert not g.check_due(2.9) and g.check_due(3.0)     # links came up at 0.0
+    assert g.checked(3.1, seen=True) is None and g.misses == 0
+    assert not g.check_due(18.0) and g.check_due(18.1)   # then every check_period_s
+    g.observe(18.5, [A, B2], True, True)                 # a link replaced: check the transport again soon
+    assert not g.check_due(21.4) and g.check_due(21.5)
+    g.unanswered(21.6)                                   # no answer is no evidence: asked again later
+    assert g.verdict is None and not g.check_due(24.5) and g.check_due(24.6)
+    g.defer_check(24.6)                                  # a token just declared gets its round trips
+    assert not g.check_due(27.5) and g.check_due(27.6)
+
+
+def test_two_answers_in_a_row_that_declarations_were_lost_ask_for_a_reopen():
+    g = LinkGuard(T)
+    g.observe(0.0, [A, B], True, True)
+    assert g.checked(3.0, seen=False) is None and g.misses == 1
+    assert g.checked(6.0, seen=True) is None and g.misses == 0        # it had only been late
+    assert g.checked(21.0, seen=True, missing=["airint/alive/base/inbox"]) is None
+    g.observe(22.0, [A, B2], True, True)                              # a changed transport starts afresh
+    assert g.misses == 0
+    assert g.checked(25.0, seen=False) is None
+    v = g.checked(28.0, seen=False, missing=["airint/alive/base/inbox"])
+    assert v.reason == "declarations-lost"
+    assert "lacks this service's token" in v.message and "airint/alive/base/inbox" in v.message
+    g2 = LinkGuard(T)
+    g2.observe(0.0, [A, B], True, True)
+    g2.observe(1.0, [], False, False)                                 # the link went down meanwhile
+    assert g2.checked(3.0, seen=False) is None and g2.misses == 0 and not g2.check_due(10.0)
 
 
 def test_no_transport_is_down_and_never_asks():
@@ -271,4 +306,127 @@ def test_a_band_link_lost_alone_gives_a_new_session_that_routes_both_ways():
         stop.set()
         base_sub.undeclare()
         base.close()
+        t.close()
+
+
+class _Reply:
+    def __init__(self, payload):
+        self.ok = None if payload is None else type("S", (), {"payload": type("P", (), {"to_bytes": lambda _s: payload})()})()
+
+
+class _Answering(_Shown):
+    """A session with links and the router's token whose check replies are given."""
+
+    def __init__(self, answers):
+        super().__init__(links=[type("Link", (), {"src": A[0], "dst": A[1], "zid": "b0"})()])
+        self.answers, self.asked = list(answers), []
+
+    def declare_subscriber(self, key, cb, **k):
+        import zenoh
+
+        cb(type("Tok", (), {"kind": zenoh.SampleKind.PUT, "key_expr": "airint/alive/base/router"})())
+        return self
+
+    def get(self, key, cb, timeout):
+        self.asked.append(key)
+        if self.answers:
+            cb(_Reply(self.answers.pop(0)))
+
+
+def test_unusable_check_answers_are_no_evidence_and_logged_once(caplog):
+    """A truncated, version-99 or error answer (a router of another version, a bad peer) never
+    asks for a reopen; the guard logs it once and asks again later."""
+    from shared.wire.protocol import LinkSeen
+
+    good = LinkSeen(robot="r1", service="filter", seen=1).encode()
+    v99 = good.replace(b"\xa1v\x01", b"\xa1v\x63")
+    assert v99 != good
+    answers = [good[:-3], v99, None, b"\xc1garbage", good]
+    fast = Thresholds(token_unseen_s=6.0, orphan_s=0.5, partial_s=3.0, check_after_s=0.2, check_period_s=0.2)
+    session = _Answering(answers)
+    with caplog.at_level(logging.INFO, "test-checks"):
+        guard = SessionGuard(session, "airint/alive/base/router", fast, logging.getLogger("test-checks"),
+                             check_key="airint/link/seen/r1/filter")
+        try:
+            guard.start_checks()
+            assert wait_for(lambda: guard.checks["answered"] >= 1, 10), guard.checks
+            assert guard.checks["bad"] == 4 and not guard.lost.is_set() and guard.guard.misses == 0
+        finally:
+            guard.close()
+    assert caplog.text.count("check answer is unusable") == 1
+    assert set(session.asked) == {"airint/link/seen/r1/filter"}
+
+
+def wait_for(pred, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
+
+
+@pytest.mark.zenoh
+def test_the_base_router_answers_the_check_and_a_lost_declaration_asks_for_a_reopen():
+    """With real Zenoh over the relay: the base router (``LinkChecks``, as services/link/router.py
+    runs it) tells a peer whether it holds its token and which base tokens it has. A service whose
+    token it holds stays up; one whose token the router lacks (as when the router rebuilt its
+    transport while the peer kept its own, clean-clone chaos run 2026-12-20) and one that lacks a
+    base token the router holds are both asked to reopen after two checks; bad check keys get an
+    error reply, logged once, and the router goes on answering."""
+    from shared.wire.bus import open_session
+    from shared.config import load_config
+    from shared.wire.protocol import Keys, LinkSeen, decode
+    from tests.chaos_helpers import PeerLink
+
+    t = PeerLink()
+    keys = Keys(t.robot_cfg.bus.prefix)
+    robot = t.robot_cfg.bus.robot_id
+    cfg = t.robot_cfg.override({("zenoh", "mode"): "peer"})
+    fast = Thresholds(token_unseen_s=6.0, orphan_s=0.5, partial_s=3.0, check_after_s=0.3, check_period_s=0.3)
+    log = logging.getLogger("test-checks")
+    guards, client = [], None
+    try:
+        opened = topology.ServiceSession(cfg, "filter", log)
+        guards.append(opened)
+        opened.guard.close()                          # the same wiring, with thresholds a test can wait for
+        opened.guard = SessionGuard(opened.session, keys.alive("base", "router"), fast, log,
+                                    base_tokens=keys.alive("base", "*"), check_key=keys.link_seen(robot, "filter"))
+        token = opened.declare_token()                # kept: zenoh undeclares a token object dropped
+        assert wait_for(lambda: opened.guard.checks["answered"] >= 3, 15), (opened.guard.checks, sorted(t.checks._alive))
+        assert not opened.lost and opened.guard.guard.misses == 0
+
+        ghost = t.robot_peer("detector")              # its check asks for a token nobody declared
+        g = SessionGuard(ghost, keys.alive("base", "router"), fast, log, base_tokens=keys.alive("base", "*"),
+                         check_key=keys.link_seen(robot, "ghost"))
+        guards.append(g)
+        g.start_checks()
+        assert g.lost.wait(15), (g.guard.state, g.checks)
+        assert g.guard.verdict.reason == "declarations-lost" and "lacks this service's token" in g.guard.verdict.message
+
+        inbox = t.base.liveliness().declare_token(keys.alive("base", "inbox"))   # a base token ...
+        blind = t.robot_peer("camera")
+        b = SessionGuard(blind, keys.alive("base", "router"), fast, log,   # ... this guard cannot see
+                         check_key=keys.link_seen(robot, "camera"))
+        guards.append(b)
+        blind_token = blind.liveliness().declare_token(keys.alive(robot, "camera"))
+        b.start_checks()
+        assert b.lost.wait(15), (b.guard.state, b.checks)
+        assert "airint/alive/base/inbox" in b.guard.verdict.message.replace(keys.prefix, "airint")
+        assert not opened.lost                        # the healthy one saw the inbox's token arrive
+
+        client = open_session(load_config(env={}).zenoh, connect=[t.base_endpoint])
+        for key in (f"{keys.prefix}/link/seen/{robot}", keys.link_seen("base", "filter")):   # short; a reserved id
+            replies = list(client.get(key, timeout=3.0))
+            assert replies and all(r.ok is None for r in replies), key
+        assert t.checks.counters["bad_keys"] == 2
+        ok = [decode(LinkSeen, r.ok.payload.to_bytes()) for r in client.get(keys.link_seen(robot, "filter"), timeout=3.0)]
+        assert [(m.seen, keys.alive("base", "inbox") in m.tokens) for m in ok] == [(1, True)]
+        for tok in (inbox, blind_token, token):
+            tok.undeclare()
+    finally:
+        for x in guards:
+            x.close()
+        if client is not None:
+            client.close()
         t.close()

@@ -7,8 +7,8 @@ import msgpack
 import pytest
 
 from shared.wire.protocol import (MAX_JPEG_BYTES, MESSAGE_TYPES, Annotation, Detections, Feedback, FeedbackAck, Frame,
-                                  FrameScore, HeadUpdate, Keys, Message, ProtocolError, Scene, SceneAck, Status,
-                                  TrainerStatus, UInt, decode, message)
+                                  FrameScore, HeadUpdate, Keys, LinkSeen, Message, ProtocolError, Scene, SceneAck,
+                                  Status, TrainerStatus, UInt, decode, message)
 
 JPEG = b"\xff\xd8\xff\xe0" + b"\0" * 16 + b"\xff\xd9"
 
@@ -24,6 +24,7 @@ def good_messages():
         Annotation("a-1", "robot1", 7, "robot1/7", 320, 240, [{"box": [0, 0, 10, 10], "label": "starfish"}], now),
         FeedbackAck("robot1", 3, "log-a"),
         FrameScore("robot1", 3, now, 0.25, 0.75, 1),
+        LinkSeen("robot1", "filter", 1, ["airint/alive/base/inbox"]),
     ]
 
 
@@ -38,7 +39,7 @@ def test_round_trip(msg):
 
 def test_every_type_is_registered():
     assert set(MESSAGE_TYPES) == {"frame", "scene", "scene_ack", "feedback", "feedback_ack", "status", "annotation",
-                                  "head", "detections", "trainer_status", "frame_score"}
+                                  "head", "detections", "trainer_status", "frame_score", "link_seen"}
 
 
 
@@ -79,6 +80,8 @@ def golden_messages():
         "trainer_status_defaults": TrainerStatus(t, "idle"),
         "frame_score": FrameScore("robot1", 42, t, 0.5, 0.75, 7),
         "frame_score_ints": FrameScore("r2", 0, 3, 0, 1, 1),
+        "link_seen": LinkSeen("robot1", "filter", 1, ["airint/alive/base/inbox", "airint/alive/base/router"]),
+        "link_seen_defaults": LinkSeen("robot1", "ghost", 0),
     }
 
 
@@ -167,6 +170,15 @@ GOLDEN = {  # encode().hex() by the hand-written SPEC checks of cf9c14a (frame_s
     "frame_score_ints": (
         "88a17601a474797065ab6672616d655f73636f7265a5726f626f74a27232a373657100a57374616d7003a66d656d6f727900"
         "a5667573656401a5636f756e7401"
+    ),
+    "link_seen": (  # added 2026-12-20 (the link guard's check); its own first bytes
+        "86a17601a474797065a96c696e6b5f7365656ea5726f626f74a6726f626f7431a773657276696365a666696c746572a47365"
+        "656e01a6746f6b656e7392b7616972696e742f616c6976652f626173652f696e626f78b8616972696e742f616c6976652f62"
+        "6173652f726f75746572"
+    ),
+    "link_seen_defaults": (
+        "86a17601a474797065a96c696e6b5f7365656ea5726f626f74a6726f626f7431a773657276696365a567686f7374a47365656e"
+        "00a6746f6b656e7390"
     ),
 }
 
@@ -310,6 +322,27 @@ def test_feedback_order_fields_checked(changes, match):
 def test_bad_feedback_acks(payload, match):
     with pytest.raises(ProtocolError, match=match):
         decode(FeedbackAck, payload)
+
+
+@pytest.mark.parametrize("payload, match", [
+    (LinkSeen("robot1", "filter", 1).encode()[:-3], "not a msgpack"),                 # truncated
+    (wire(LinkSeen("robot1", "filter", 1), v=99), "schema version 99"),
+    (wire(LinkSeen("robot1", "filter", 1), seen=2), "seen: 2 not one of"),
+    (wire(LinkSeen("robot1", "filter", 1), service="a/b"), "service: 'a/b' is not an id"),
+    (wire(LinkSeen("robot1", "filter", 1), tokens="x"), "tokens"),
+    (wire(LinkSeen("robot1", "filter", 1), robot="link"), "reserved"),                 # the key's own chunk
+])
+def test_bad_link_checks(payload, match):
+    with pytest.raises(ProtocolError, match=match):
+        decode(LinkSeen, payload)
+
+
+def test_link_check_keys():
+    k = Keys("airint")
+    assert k.link_seen("robot1", "filter") == "airint/link/seen/robot1/filter"
+    assert k.parse_link_seen("airint/link/seen/robot1/filter") == ("robot1", "filter")
+    for bad in ("airint/link/seen/robot1", "airint/alive/robot1/filter", "other/link/seen/r/f", "airint/link/seen/r/f/x"):
+        assert k.parse_link_seen(bad) is None, bad
 
 
 def test_annotation_boxes_must_be_inside_image():

@@ -45,6 +45,16 @@ It asks for a reopen (first match):
    one that stays without links will not come back;
 3. ``token-unseen``: ``unverified`` for ``token_unseen_s``: a fresh transport brings the base
    router's token within a round trip or two; without it, declarations were lost.
+4. ``declarations-lost``: ``up``, but the base router's answer to the guard's check (a query on
+   ``{prefix}/link/seen/{robot}/{service}``, :class:`shared.wire.protocol.LinkSeen`) says, in
+   ``check_misses`` answers in a row, that the router lacks this service's token or holds a base
+   service's token this session has not seen. The router can rebuild its transport to a peer while
+   the peer keeps its own (same zenoh id, links re-added): neither side declares anything again, so
+   the base never routes the peer's subscriptions (its acks stop) and the peer's look stays ``up``
+   (clean-clone chaos runs, 2026-12-20: scenario 3 [tun], 68 scenes re-sent for two minutes, their
+   acks never routed back; scenario 2 [relay], at the very start, the filter and the inbox never
+   saw each other's tokens). The check runs ``check_after_s`` after the links change, then every
+   ``check_period_s``; an unanswered check (a plain router, a link going down) is no evidence.
 """
 from __future__ import annotations
 
@@ -74,13 +84,20 @@ class Thresholds:
     token_unseen_s: float
     orphan_s: float
     partial_s: float
+    check_after_s: float = 3.0
+    check_period_s: float = 15.0
+    check_misses: int = 2
 
     @classmethod
     def from_lease(cls, lease_s: float) -> "Thresholds":
         """Two leases for the token (what the former robot router's watchdog waited); half a second
         for a transport without links (a closing one lasts milliseconds, looked at every 0.1 s); a
-        lease after a partial loss (the other links' leases have run out by then if the link is down)."""
-        return cls(token_unseen_s=2.0 * lease_s, orphan_s=min(0.5, lease_s), partial_s=lease_s)
+        lease after a partial loss (the other links' leases have run out by then if the link is down).
+        The router's check a lease after the links change (declarations cross in a round trip or two),
+        then every five leases (about 0.2 kB each way per check, on the radio link's budget), and
+        a reopen only after two answers in a row said declarations were lost."""
+        return cls(token_unseen_s=2.0 * lease_s, orphan_s=min(0.5, lease_s), partial_s=lease_s,
+                   check_after_s=lease_s, check_period_s=5.0 * lease_s, check_misses=2)
 
 
 Link = tuple[str, str]   # (src, dst) of a link to the base router
@@ -95,6 +112,8 @@ class LinkGuard:
         self.partial_since: float | None = None   # a link lost while others stayed ...
         self.partial_kept: frozenset = frozenset()   # ... and the ones that stayed
         self.verdict: Reopen | None = None
+        self.next_check: float | None = None   # when the router's check is due (links up)
+        self.misses = 0                        # its answers in a row that found declarations lost
 
     def _enter(self, state: State, now: float) -> None:
         if self.state is not state:
@@ -107,6 +126,9 @@ class LinkGuard:
             return None
         links = frozenset(links)
         gone, kept = self.links - links, self.links & links
+        if links != self.links:   # a new or changed transport: check it once declarations had time
+            self.next_check = now + self.t.check_after_s if links else None
+            self.misses = 0
         self.links = links
         if not links:
             self.partial_since = None   # the transport closes (down) or is replaced (orphaned, below)
@@ -127,6 +149,41 @@ class LinkGuard:
             return self._reopen("token-unseen", f"linked to the base router for {now - self.since:.1f} s "
                                                 "without its liveliness token: declarations were lost")
         return None
+
+    def check_due(self, now: float) -> bool:
+        """Whether to ask the base router now if it holds this service's declarations (``up`` only:
+        the other states have their own rules)."""
+        return (self.verdict is None and self.state is State.UP and self.next_check is not None
+                and now >= self.next_check)
+
+    def checked(self, now: float, seen: bool, missing: Iterable[str] = ()) -> Reopen | None:
+        """The router's answer: ``seen``, it holds this service's token; ``missing``, the base tokens
+        it holds that this session has not seen."""
+        if self.verdict is not None or self.state is not State.UP:
+            return None   # the links changed while the check was out: a new one is scheduled
+        missing = sorted(missing)
+        if seen and not missing:
+            self.misses, self.next_check = 0, now + self.t.check_period_s
+            return None
+        self.misses += 1
+        self.next_check = now + self.t.check_after_s
+        if self.misses < self.t.check_misses:
+            return None
+        why = [] if seen else ["the base router lacks this service's token"]
+        if missing:
+            why.append(f"this session lacks the base tokens {missing}")
+        return self._reopen("declarations-lost", f"{' and '.join(why)} ({self.misses} checks in a row): "
+                                                 "a transport rebuilt on one side only")
+
+    def defer_check(self, now: float) -> None:
+        """Give declarations just made (the service's token) ``check_after_s`` to reach the router."""
+        if self.next_check is not None:
+            self.next_check = max(self.next_check, now + self.t.check_after_s)
+
+    def unanswered(self, now: float) -> None:
+        """No answer to the check (a router without the check, a link going down): no evidence."""
+        if self.verdict is None and self.next_check is not None:
+            self.next_check = now + self.t.check_after_s
 
     def _reopen(self, reason: str, message: str) -> Reopen:
         self.verdict = Reopen(reason, message)
@@ -184,23 +241,36 @@ def shutdown_sockets(links: Iterable[Link], abort: bool = False) -> int:
 
 class SessionGuard:
     """Runs a :class:`LinkGuard` on ``session`` (a robot peer) in a thread until :meth:`close`;
-    :attr:`lost` is set once it asks for a reopen."""
+    :attr:`lost` is set once it asks for a reopen.
+
+    ``router_token``: the base router's liveliness token; ``base_tokens``: the key expression of the
+    base services' tokens it compares with the router's answer (default: the router's token alone);
+    ``check_key``: where the base router answers the check (``{prefix}/link/seen/{robot}/{service}``;
+    None: no check). Checks begin once :meth:`start_checks` says the service's token is declared."""
 
     PERIOD_S = 0.1
+    CHECK_TIMEOUT_S = 2.0
 
-    def __init__(self, session, router_token: str, thresholds: Thresholds, log: logging.Logger):
+    def __init__(self, session, router_token: str, thresholds: Thresholds, log: logging.Logger,
+                 base_tokens: str | None = None, check_key: str | None = None):
         import zenoh
 
         self.session, self.log = session, log
+        self.router_token, self.check_key = router_token, check_key
         self.guard = LinkGuard(thresholds)
         self._tokens: set[str] = set()
         self._stop = threading.Event()
         self.lost = threading.Event()
+        self._answers: list = []             # (payload or None) from zenoh's thread, read by ours
+        self._check_sent: float | None = None
+        self._checking = threading.Event()   # the service's token is declared: the check may ask for it
+        self._deferred = False
+        self.checks = {"sent": 0, "answered": 0, "unanswered": 0, "bad": 0}
 
         def on_token(sample) -> None:   # zenoh's callback thread: only record and return
             (self._tokens.add if sample.kind == zenoh.SampleKind.PUT else self._tokens.discard)(str(sample.key_expr))
 
-        self._sub = session.liveliness().declare_subscriber(router_token, on_token, history=True)
+        self._sub = session.liveliness().declare_subscriber(base_tokens or router_token, on_token, history=True)
         self._thread = threading.Thread(target=self._run, daemon=True, name="link-guard")
         self._thread.start()
 
@@ -215,6 +285,44 @@ class SessionGuard:
         links = frozenset((str(ln.src), str(ln.dst)) for ln in self.session.info.links() if str(ln.zid) in routers)
         return links, bool(routers)
 
+    def start_checks(self) -> None:
+        """The service has declared its liveliness token: from now on the router must hold it."""
+        self._checking.set()
+
+    def _ask(self, now: float) -> None:
+        """Send the check; its reply (or none, at the timeout) is read by :meth:`_check_answer`."""
+        def on_reply(reply) -> None:   # zenoh's thread: copy and return
+            self._answers.append(reply.ok.payload.to_bytes() if reply.ok is not None else None)
+
+        self._answers.clear()
+        self._check_sent = now
+        self.checks["sent"] += 1
+        self.session.get(self.check_key, on_reply, timeout=self.CHECK_TIMEOUT_S)
+
+    def _check_answer(self, now: float) -> Reopen | None:
+        from shared.wire.protocol import LinkSeen, ProtocolError, decode
+
+        if self._answers:
+            payload, self._check_sent = self._answers[0], None
+            try:
+                if payload is None:
+                    raise ProtocolError("an error reply")
+                ans = decode(LinkSeen, payload)
+            except ProtocolError as e:
+                self.checks["bad"] += 1
+                if self.checks["bad"] == 1:   # once: a router of another version would say so every check
+                    self.log.warning("link guard: the base router's check answer is unusable (%s)", e)
+                self.guard.unanswered(now)
+                return None
+            self.checks["answered"] += 1
+            missing = [t for t in ans.tokens if t not in self._tokens]
+            return self.guard.checked(now, bool(ans.seen), missing)
+        if now - self._check_sent > self.CHECK_TIMEOUT_S + 0.5:
+            self._check_sent = None
+            self.checks["unanswered"] += 1
+            self.guard.unanswered(now)
+        return None
+
     def _run(self) -> None:
         state = self.guard.state
         while not self._stop.wait(self.PERIOD_S):
@@ -222,7 +330,20 @@ class SessionGuard:
                 links, transport = self.look()
             except Exception:   # the session is closing
                 return
-            verdict = self.guard.observe(time.monotonic(), links, bool(self._tokens), transport)
+            now = time.monotonic()
+            verdict = self.guard.observe(now, links, self.router_token in self._tokens, transport)
+            if self._checking.is_set() and not self._deferred:
+                self._deferred = True
+                self.guard.defer_check(now)
+            try:
+                if verdict is None and self._check_sent is not None:
+                    verdict = self._check_answer(now)
+                elif verdict is None and self.check_key and self._deferred and self.guard.check_due(now):
+                    self._ask(now)
+            except Exception as e:   # the session is closing, or zenoh refused the query: no evidence
+                self._check_sent = None
+                self.guard.unanswered(now)
+                self.log.debug("link guard: check not sent (%s)", e)
             if self.guard.state is not state:
                 self.log.info("link guard: %s -> %s", state.value, self.guard.state.value)
                 state = self.guard.state

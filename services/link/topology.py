@@ -139,7 +139,7 @@ class ServiceSession:
     """A robot service's open session and its link guard (None for a client)."""
 
     def __init__(self, cfg, name: str, log):
-        self.log = log
+        self.log, self.cfg, self.name = log, cfg, name
         self.session = zenoh.open(service_config(cfg, name))
         self.guard = None
         if cfg.zenoh.mode == "peer":
@@ -147,11 +147,24 @@ class ServiceSession:
             from shared.wire.protocol import Keys
 
             try:
-                self.guard = SessionGuard(self.session, Keys(cfg.bus.prefix).alive("base", "router"),
-                                          Thresholds.from_lease(cfg.link.lease_ms / 1000.0), log)
+                keys = Keys(cfg.bus.prefix)
+                self.guard = SessionGuard(self.session, keys.alive("base", "router"),
+                                          Thresholds.from_lease(cfg.link.lease_ms / 1000.0), log,
+                                          base_tokens=keys.alive("base", "*"),
+                                          check_key=keys.link_seen(cfg.bus.robot_id, name))
             except BaseException:
                 self.session.close()
                 raise
+
+    def declare_token(self):
+        """The service's liveliness token (``{prefix}/alive/{robot}/{name}``), declared once what it
+        subscribes to is declared; a peer's link guard then checks that the base router holds it."""
+        from shared.wire.protocol import Keys
+
+        token = self.session.liveliness().declare_token(Keys(self.cfg.bus.prefix).alive(self.cfg.bus.robot_id, self.name))
+        if self.guard is not None:
+            self.guard.start_checks()
+        return token
 
     @property
     def lost(self) -> bool:

@@ -48,7 +48,7 @@ def main(cfg, replay_factory=None) -> int:
     for opened in service_sessions(cfg, "camera", log, stop):  # a new session only if the guard asks
         session = opened.session
         publisher = declare_publisher(session, keys.frame(robot), "frame")
-        token = session.liveliness().declare_token(keys.alive(robot, "camera"))
+        token = opened.declare_token()  # after its other declarations; the link guard then checks that the base router holds it
         status = StatusReporter(session, keys, robot, "camera", cfg.runtime.status_period_s)
         log.info("publishing %s at %.1f fps on %s", cam.source, cam.fps, keys.frame(robot))
         while img is not None and not stop.is_set() and not opened.lost:

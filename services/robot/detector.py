@@ -180,7 +180,7 @@ def run(cfg, stop, core: OnboardDetector | None = None) -> int:
                 subscribe(session, keys.trainer_status(), trainer_status),
                 session.liveliness().declare_subscriber(keys.alive("base", "trainer"), on_token, history=True)]
         pub = declare_publisher(session, keys.detections(robot), "status")
-        token = session.liveliness().declare_token(keys.alive(robot, "detector"))
+        token = opened.declare_token()  # after its other declarations; the link guard then checks that the base router holds it
         status = StatusReporter(session, keys, robot, "detector", cfg.runtime.status_period_s)
         timeout = cfg.detector.head_query_timeout_s
         session.get(keys.head(), on_reply, timeout=timeout)

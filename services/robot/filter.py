@@ -239,7 +239,7 @@ def main(cfg) -> int:
             except Exception as e:  # the base re-sends what it has no ack for; the next ack repairs it
                 log_.warning("sending the feedback ack failed (%s)", e)
 
-        token = session.liveliness().declare_token(keys.alive(robot, "filter"))
+        token = opened.declare_token()  # after its other declarations; the link guard then checks that the base router holds it
         status = StatusReporter(session, keys, robot, "filter", cfg.runtime.status_period_s)
         scores = declare_publisher(session, keys.score(robot), "score")  # DROP: never blocks the loop
         log_.info("scoring frames of %s (memory N=%d)", keys.frame(robot), scorer.memory.n)

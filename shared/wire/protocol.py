@@ -27,7 +27,7 @@ MAX_BOXES = 100
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 # Second chunks of the key space that are not robots; a robot with such an id would collide.
-RESERVED_IDS = frozenset({"alive", "base", "model"})
+RESERVED_IDS = frozenset({"alive", "base", "link", "model"})
 
 
 class ProtocolError(ValueError):
@@ -128,6 +128,21 @@ class Keys:
         parts = str(key).split("/")
         head = self.prefix.split("/")
         if len(parts) != len(head) + 3 or parts[: len(head)] != head or parts[len(head)] != "alive":
+            return None
+        return parts[-2], parts[-1]
+
+    # the base router's answer to a robot peer's link guard: does it hold that service's token?
+    def link_seen(self, robot: str, service: str) -> str:
+        return f"{self.prefix}/link/seen/{robot}/{service}"
+
+    def link_seen_all(self) -> str:
+        return f"{self.prefix}/link/seen/**"
+
+    def parse_link_seen(self, key: str) -> tuple[str, str] | None:
+        """``airint/link/seen/{robot}/{service}`` -> ``(robot, service)``; None if not such a key."""
+        parts = str(key).split("/")
+        head = self.prefix.split("/")
+        if len(parts) != len(head) + 4 or parts[: len(head)] != head or parts[len(head): len(head) + 2] != ["link", "seen"]:
             return None
         return parts[-2], parts[-1]
 
@@ -549,6 +564,20 @@ class FrameScore(Message):
     memory: Float                   # the visual memory's interestingness
     fused: Float                    # max(memory, confidence of a human-informed class): what selection uses
     count: UInt                     # this is the filter's count-th scored frame
+
+
+@message("link_seen")
+class LinkSeen(Message):
+    """Reply of the base router to a query on ``{p}/link/seen/{robot}/{service}`` (a robot peer's
+    link guard, services/link/guard.py): whether the router holds that service's liveliness token
+    (``seen`` 1 or 0), and the base services' tokens it holds (``{p}/alive/base/*``). A zenoh
+    transport the router rebuilt while the peer kept its own carries neither side's declarations
+    again; this is how the peer finds out (docs/link.md, "The link guard")."""
+
+    robot: RobotId
+    service: Id
+    seen: Annotated[UInt, one_of((0, 1))]
+    tokens: Names = field(default_factory=list)
 
 
 def encode(msg: Message) -> bytes:
