@@ -172,10 +172,13 @@ def test_malformed_messages_on_every_key_are_survived(base):
     trainer_bad = bad_payloads(protocol.TrainerStatus(time.time(), "idle").encode())
     for payload in scene_key_bad.values():
         put(base.robot, KEYS.scene(ROBOT, 1), payload, "scene")
+    # Sent reliably ("control": BLOCK): the status keys' own QoS is DROP, and zenoh may drop a 9 MiB
+    # put under load (a clean-clone .ci/run, 2026-12-20: one too few counted). What is tested is the
+    # inbox's handling of what arrives, not zenoh's delivery of a droppable put.
     for payload in status_bad.values():
-        put(base.robot, KEYS.status(ROBOT), payload, "status")
+        put(base.robot, KEYS.status(ROBOT), payload, "control")
     for payload in trainer_bad.values():
-        put(base.robot, KEYS.trainer_status(), payload, "status")
+        put(base.robot, KEYS.trainer_status(), payload, "control")
     put(base.robot, "airint/robot1/scene/not-a-number", make_scene(ROBOT, 1).encode(), "scene")
     put(base.robot, KEYS.scene(ROBOT, 99), make_scene(ROBOT, 1).encode(), "scene")   # key and message disagree
     base.send(make_scene(ROBOT, 7))                                                     # and then a good one
@@ -184,7 +187,7 @@ def test_malformed_messages_on_every_key_are_survived(base):
     expected = {"bad_scene": len(scene_key_bad) + 2, "bad_status": len(status_bad),
                 "bad_trainer_status": len(trainer_bad), "bad_liveliness": 1}
     assert wait_until(lambda: all(base.inbox_counters().get(k) == v for k, v in expected.items()), 10), \
-        base.inbox_counters()
+        ({k: base.inbox_counters().get(k) for k in (*expected, "scenes_overflowed")}, expected)
     assert base.inbox.is_alive()
     assert [s["seq"] for s in base.client.get("/api/scenes").json()["scenes"]] == [7]
     assert not list(Path(base.cfg.base.data_dir).rglob("*.tmp"))    # nothing half-written
