@@ -41,15 +41,13 @@ import torch
 import torch.nn.functional as F
 from torchvision.ops import batched_nms, box_iou
 
+from research.probe_representation import BG_IOU, FALSE_ALARMS, SCALE, photo_hits, prototypes
 from shared.detection.boxes import ON_INSTANCE_IOU
 from shared.detection.data import coco_ap, load_split, read_bgr, transformed_sample
 from shared.detection.fewshot import k_shot_images
 from shared.detection.model import feature_maps, last_layer, load_checkpoint
 from shared.paths import aquarium_dir, base_checkpoint
 
-SCALE = 20.0       # the detector's cosine scale
-BG_IOU = 0.3       # shot-photo proposals below this IoU with every box are background
-FALSE_ALARMS = 0.05
 MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 STD = np.array([0.229, 0.224, 0.225], np.float32)
 
@@ -103,17 +101,6 @@ def representations(model, embed: CropEmbedder, im, with_gt: bool):
     return {"last_layer": ll, "crop": crop, "last_layer+crop": torch.cat([ll, crop], 1)}, boxes, len(props), gt
 
 
-def prototypes(shots: dict, kind: str, novel) -> torch.Tensor:
-    """Rows: background, then each novel class imprinted centred on its own shot photos' background."""
-    bg_all = torch.cat([f for c in novel for f in shots[c]["bg"][kind]])
-    rows = [F.normalize(F.normalize(bg_all, dim=1).mean(0), dim=0)]
-    for c in novel:
-        fg = torch.cat(shots[c]["fg"][kind])
-        bg = torch.cat(shots[c]["bg"][kind])
-        rows.append(F.normalize(F.normalize(fg, dim=1).mean(0) - F.normalize(bg, dim=1).mean(0), dim=0))
-    return torch.stack(rows)
-
-
 def score(ev_reps, kind, W, novel, eval_imgs, top: int, cascade: tuple | None = None):
     """(detections per photo for coco_ap, per-class photo-level hit rates) over the first ``top``
     proposals, or with ``cascade = (kind0, W0, m)``: the ``m`` proposals that ``kind0`` scores
@@ -145,12 +132,7 @@ def score(ev_reps, kind, W, novel, eval_imgs, top: int, cascade: tuple | None = 
                 best_pos[c].append(float(prob[on, ci].max()) if on.any() else 0.0)
             else:
                 best_neg[c].append(float(prob[:, ci].max()) if P else 0.0)
-    hits = {}
-    for c in novel:
-        t = float(np.quantile(best_neg[c], 1 - FALSE_ALARMS)) if best_neg[c] else 1.0
-        hits[c] = {"hit": float(np.mean(np.asarray(best_pos[c]) > t)) if best_pos[c] else 0.0,
-                   "ceiling": float(np.mean(reach[c])) if reach[c] else 0.0, "photos": len(best_pos[c])}
-    return dets, hits
+    return dets, photo_hits(best_pos, best_neg, reach, novel)
 
 
 def main(argv=None) -> int:

@@ -101,12 +101,18 @@ def score(ev_reps, kind, W, novel, eval_imgs, size):
                 best_pos[c].append(float(prob[on, ci].max()) if on.any() else 0.0)
             else:
                 best_neg[c].append(float(prob[:, ci].max()))
+    return dets, photo_hits(best_pos, best_neg, reach, novel)
+
+
+def photo_hits(best_pos: dict, best_neg: dict, reach: dict, novel) -> dict:
+    """Per class: the share of photos showing it whose best on-instance score beats what
+    ``FALSE_ALARMS`` of the photos without it reach, that share's ceiling, and the photos."""
     hits = {}
     for c in novel:
         t = float(np.quantile(best_neg[c], 1 - FALSE_ALARMS)) if best_neg[c] else 1.0
         hits[c] = {"hit": float(np.mean(np.asarray(best_pos[c]) > t)) if best_pos[c] else 0.0,
                    "ceiling": float(np.mean(reach[c])) if reach[c] else 0.0, "photos": len(best_pos[c])}
-    return dets, hits
+    return hits
 
 
 def main(argv=None) -> int:

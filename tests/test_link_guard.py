@@ -334,8 +334,9 @@ class _Answering(_Shown):
 
 
 def test_unusable_check_answers_are_no_evidence_and_logged_once(caplog):
-    """A truncated, version-99 or error answer (a router of another version, a bad peer) never
-    asks for a reopen; the guard logs it once and asks again later."""
+    """A truncated, version-99 or garbage answer (a router of another version, a bad peer) never
+    asks for a reopen; the guard logs it once and asks again later. An error reply (zenoh sends one
+    when a query times out on a lossy link) is no answer, not logged."""
     from shared.wire.protocol import LinkSeen
 
     good = LinkSeen(robot="r1", service="filter", seen=1).encode()
@@ -350,7 +351,8 @@ def test_unusable_check_answers_are_no_evidence_and_logged_once(caplog):
         try:
             guard.start_checks()
             assert wait_for(lambda: guard.checks["answered"] >= 1, 10), guard.checks
-            assert guard.checks["bad"] == 4 and not guard.lost.is_set() and guard.guard.misses == 0
+            assert guard.checks["bad"] == 3 and guard.checks["unanswered"] == 1
+            assert not guard.lost.is_set() and guard.guard.misses == 0
         finally:
             guard.close()
     assert caplog.text.count("check answer is unusable") == 1

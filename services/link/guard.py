@@ -304,9 +304,11 @@ class SessionGuard:
 
         if self._answers:
             payload, self._check_sent = self._answers[0], None
+            if payload is None:   # an error reply: zenoh's own at the timeout (a lossy link), or a bad key
+                self.checks["unanswered"] += 1
+                self.guard.unanswered(now)
+                return None
             try:
-                if payload is None:
-                    raise ProtocolError("an error reply")
                 ans = decode(LinkSeen, payload)
             except ProtocolError as e:
                 self.checks["bad"] += 1

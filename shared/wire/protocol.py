@@ -123,13 +123,17 @@ class Keys:
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/**"
 
-    def parse_alive(self, key: str) -> tuple[str, str] | None:
-        """``airint/alive/{robot}/{service}`` -> ``(robot, service)``; None if not such a key."""
+    def _robot_service(self, key: str, *branch: str) -> tuple[str, str] | None:
+        """``{prefix}/{branch...}/{robot}/{service}`` -> ``(robot, service)``; None if not such a key."""
         parts = str(key).split("/")
-        head = self.prefix.split("/")
-        if len(parts) != len(head) + 3 or parts[: len(head)] != head or parts[len(head)] != "alive":
+        head = [*self.prefix.split("/"), *branch]
+        if len(parts) != len(head) + 2 or parts[: len(head)] != head:
             return None
         return parts[-2], parts[-1]
+
+    def parse_alive(self, key: str) -> tuple[str, str] | None:
+        """``airint/alive/{robot}/{service}`` -> ``(robot, service)``; None if not such a key."""
+        return self._robot_service(key, "alive")
 
     # the base router's answer to a robot peer's link guard: does it hold that service's token?
     def link_seen(self, robot: str, service: str) -> str:
@@ -140,11 +144,7 @@ class Keys:
 
     def parse_link_seen(self, key: str) -> tuple[str, str] | None:
         """``airint/link/seen/{robot}/{service}`` -> ``(robot, service)``; None if not such a key."""
-        parts = str(key).split("/")
-        head = self.prefix.split("/")
-        if len(parts) != len(head) + 4 or parts[: len(head)] != head or parts[len(head): len(head) + 2] != ["link", "seen"]:
-            return None
-        return parts[-2], parts[-1]
+        return self._robot_service(key, "link", "seen")
 
     def parse_scene(self, key: str) -> tuple[str, int] | None:
         """``airint/{robot}/scene/{seq}`` -> ``(robot, seq)``; None if not such a key."""
