@@ -39,10 +39,9 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torchvision.ops import batched_nms, box_iou
+from torchvision.ops import box_iou
 
-from research.probe_representation import BG_IOU, FALSE_ALARMS, SCALE, photo_hits, prototypes
-from shared.detection.boxes import ON_INSTANCE_IOU
+from research.probe_representation import BG_IOU, FALSE_ALARMS, SCALE, prototypes, score_proposals
 from shared.detection.data import coco_ap, load_split, read_bgr, transformed_sample
 from shared.detection.fewshot import k_shot_images
 from shared.detection.model import feature_maps, last_layer, load_checkpoint
@@ -106,33 +105,16 @@ def score(ev_reps, kind, W, novel, eval_imgs, top: int, cascade: tuple | None = 
     proposals, or with ``cascade = (kind0, W0, m)``: the ``m`` proposals that ``kind0`` scores
     highest for any novel class, re-scored by ``kind`` (what a robot re-embedding only its best
     candidates would see)."""
-    dets, best_pos, best_neg, reach = [], {c: [] for c in novel}, {c: [] for c in novel}, {c: [] for c in novel}
-    n = len(novel)
-    for (rep, boxes, P, _), im in zip(ev_reps, eval_imgs):
-        if cascade:
-            kind0, W0, m = cascade
-            first = (SCALE * F.normalize(rep[kind0][:P], dim=1) @ W0.T).softmax(1)[:, 1:].max(1)[0]
-            idx = first.topk(min(m, P))[1]
-        else:
-            idx = torch.arange(min(P, top) if top else P)
-        prob = (SCALE * F.normalize(rep[kind][idx], dim=1) @ W.T).softmax(1)[:, 1:]
-        orig = boxes[idx]
-        P = len(idx)
-        bx = orig.repeat_interleave(n, 0)
-        sc = prob.reshape(-1)
-        lb = torch.arange(1, n + 1).repeat(P)
-        keep = sc > 0.01
-        kk = batched_nms(bx[keep], sc[keep], lb[keep], 0.5)[:50]
-        dets.append({"boxes": bx[keep][kk], "scores": sc[keep][kk], "labels": lb[keep][kk]})
-        for ci, c in enumerate(novel):
-            inst = [b for b, lab in zip(im.boxes, im.labels) if lab == c]
-            if inst:
-                on = box_iou(orig, torch.as_tensor(np.asarray(inst, np.float32))).max(1)[0] >= ON_INSTANCE_IOU
-                reach[c].append(bool(on.any()))
-                best_pos[c].append(float(prob[on, ci].max()) if on.any() else 0.0)
+    def photos():
+        for (rep, boxes, P, _), im in zip(ev_reps, eval_imgs):
+            if cascade:
+                kind0, W0, m = cascade
+                first = (SCALE * F.normalize(rep[kind0][:P], dim=1) @ W0.T).softmax(1)[:, 1:].max(1)[0]
+                idx = first.topk(min(m, P))[1]
             else:
-                best_neg[c].append(float(prob[:, ci].max()) if P else 0.0)
-    return dets, photo_hits(best_pos, best_neg, reach, novel)
+                idx = torch.arange(min(P, top) if top else P)
+            yield (SCALE * F.normalize(rep[kind][idx], dim=1) @ W.T).softmax(1)[:, 1:], boxes[idx], im
+    return score_proposals(photos(), novel)
 
 
 def main(argv=None) -> int:

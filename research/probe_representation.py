@@ -80,13 +80,21 @@ def prototypes(shots: dict, kind: str, novel) -> torch.Tensor:
 
 def score(ev_reps, kind, W, novel, eval_imgs, size):
     """(detections per image for coco_ap, per-class image-level hit rates)."""
+    def photos():
+        for (rep, boxes, P, _, hw), im in zip(ev_reps, eval_imgs):
+            prob = (SCALE * F.normalize(rep[kind][:P], dim=1) @ W.T).softmax(1)[:, 1:]
+            sy, sx = hw[0] / size, hw[1] / size
+            yield prob, boxes[:P] * torch.tensor([sx, sy, sx, sy]), im
+    return score_proposals(photos(), novel)
+
+
+def score_proposals(photos, novel):
+    """``photos``: per photo (novel-class probabilities (P, n), the proposals in its pixels (P, 4),
+    the photo): (detections per photo for coco_ap, :func:`photo_hits`)."""
     dets, best_pos, best_neg, reach = [], {c: [] for c in novel}, {c: [] for c in novel}, {c: [] for c in novel}
     n = len(novel)
-    for (rep, boxes, P, _, hw), im in zip(ev_reps, eval_imgs):
-        prob = (SCALE * F.normalize(rep[kind][:P], dim=1) @ W.T).softmax(1)[:, 1:]
-        sy, sx = hw[0] / size, hw[1] / size
-        scale = torch.tensor([sx, sy, sx, sy])
-        orig = boxes[:P] * scale
+    for prob, orig, im in photos:
+        P = len(orig)
         bx = orig.repeat_interleave(n, 0)
         sc = prob.reshape(-1)
         lb = torch.arange(1, n + 1).repeat(P)
@@ -100,7 +108,7 @@ def score(ev_reps, kind, W, novel, eval_imgs, size):
                 reach[c].append(bool(on.any()))
                 best_pos[c].append(float(prob[on, ci].max()) if on.any() else 0.0)
             else:
-                best_neg[c].append(float(prob[:, ci].max()))
+                best_neg[c].append(float(prob[:, ci].max()) if P else 0.0)
     return dets, photo_hits(best_pos, best_neg, reach, novel)
 
 

@@ -172,13 +172,14 @@ def test_malformed_messages_on_every_key_are_survived(base):
     trainer_bad = bad_payloads(protocol.TrainerStatus(time.time(), "idle").encode())
     for payload in scene_key_bad.values():
         put(base.robot, KEYS.scene(ROBOT, 1), payload, "scene")
-    # Sent reliably ("control": BLOCK): the status keys' own QoS is DROP, and zenoh may drop a 9 MiB
-    # put under load (a clean-clone .ci/run, 2026-12-20: one too few counted). What is tested is the
-    # inbox's handling of what arrives, not zenoh's delivery of a droppable put.
+    # The status keys' own QoS (DROP: such a put never blocks). A known flake, cause not pinned down
+    # (2026-12-20: failed in 2 of 3 clean-clone .ci/runs and 1 of 3 local runs, passes alone): once
+    # the counts fell short, once scene 7 was never acked while the bad token went and came (a
+    # session closed and reopened). Sending these 9 MiB puts reliably (BLOCK) did not help.
     for payload in status_bad.values():
-        put(base.robot, KEYS.status(ROBOT), payload, "control")
+        put(base.robot, KEYS.status(ROBOT), payload, "status")
     for payload in trainer_bad.values():
-        put(base.robot, KEYS.trainer_status(), payload, "control")
+        put(base.robot, KEYS.trainer_status(), payload, "status")
     put(base.robot, "airint/robot1/scene/not-a-number", make_scene(ROBOT, 1).encode(), "scene")
     put(base.robot, KEYS.scene(ROBOT, 99), make_scene(ROBOT, 1).encode(), "scene")   # key and message disagree
     base.send(make_scene(ROBOT, 7))                                                     # and then a good one
