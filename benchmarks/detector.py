@@ -3,7 +3,9 @@
 * ``detector_fps_320_1thread``: onboard detector (base checkpoint, BatchNorms folded as on the
   robot) frames/s on the camera's frames (``frame_size``: config camera.width x height, 320x320
   by default; the model resizes them to its input), 1 thread; ``detector_fps_320_1thread_unfolded``:
-  the same model unfolded, measured in turns with it;
+  the same model unfolded, measured in turns with it; ``detector_fps_320_1thread_taught_class``:
+  the folded model with one class imprinted, in the same turns (a crop model embeds
+  ``detector_crops_per_frame_taught_class`` crops a frame only then: docs/detector.md, "Crops");
 * ``finetune_it_per_s``: last-layer iterations/s on cached box-head features (4 images x 128 RoIs);
 * ``full_forward_it_per_s``: the same step through full forward passes (what the cache saves);
 * ``annotation_to_detection_s``: an annotation put on Zenoh -> the robot's first detection of the
@@ -36,6 +38,20 @@ def _images(novel: str = "stingray"):
     train, _ = load_split(str(aquarium_dir()), ["train"], keep=[novel])
     valid, _ = load_split(str(aquarium_dir()), ["valid"], keep=[novel])
     return [im for im in train if novel in im.labels][:3], [im for im in valid if novel in im.labels][:6]
+
+
+def _with_taught_class(robot_model, model, shot):
+    """A copy of the (folded) robot model whose last layer has one class imprinted from ``shot``'s
+    boxes (cached on the unfolded ``model``, as the trainer does), crops switched on if it reads them."""
+    from shared.detection.fewshot import cache_image, imprint
+    from shared.detection.model import last_layer, read_bgr, sync_crop_need
+
+    c = cache_image(model, read_bgr(shot.path), shot.boxes, list(shot.labels))
+    taught = copy.deepcopy(robot_model)
+    lab = sorted(set(shot.labels))[0]
+    imprint(last_layer(taught), f"taught-{lab}", c.gt_features(lab), c.background_features())
+    sync_crop_need(taught)
+    return taught
 
 
 def bench_fps(models, images, n: int = 30, size: tuple[int, int] | None = None) -> list[float]:
@@ -188,7 +204,7 @@ def _delays(latency: float, any_box: float, t_head: float) -> dict:
 
 def bench_detector(quick: bool = False) -> dict:
     """All detector figures (1 torch thread). Missing checkpoint or data set: ``{"skipped": why}``."""
-    from shared.detection.model import CosineBoxPredictor, fold_batchnorm, last_layer, load_checkpoint
+    from shared.detection.model import CosineBoxPredictor, fold_batchnorm, last_layer, load_checkpoint, sync_crop_need
     from shared.detection.headsync import head_message
 
     if not CHECKPOINT.exists() or not aquarium_dir().exists():
@@ -207,9 +223,15 @@ def bench_detector(quick: bool = False) -> dict:
         cam = load_config(env={}).camera  # the robot's detector sees the camera's frames, not the photos
         size = (cam.width, cam.height) if cam.width and cam.height else None
         out["frame_size"] = list(size) if size else None
-        folded, plain = bench_fps([robot_model, model], held, 10 if quick else 30, size=size)
+        # a crop model embeds its best proposals' crops only once a class is taught (CropRoIPool):
+        # the same robot model with one class imprinted from a training photo, in the same turns
+        taught = _with_taught_class(robot_model, model, shots[0])
+        folded, plain, with_class = bench_fps([robot_model, model, taught], held, 10 if quick else 30, size=size)
         out["detector_fps_320_1thread"] = round(folded, 2)
         out["detector_fps_320_1thread_unfolded"] = round(plain, 2)
+        out["detector_fps_320_1thread_taught_class"] = round(with_class, 2)
+        out["detector_crops_per_frame_taught_class"] = int(getattr(taught.roi_heads.box_roi_pool, "top", 0)) \
+            if sync_crop_need(taught) else 0
         cached, full = bench_finetune(model, shots + held, 50 if quick else 200)
         out["finetune_it_per_s"] = round(cached, 1)
         out["full_forward_it_per_s"] = round(full, 2)

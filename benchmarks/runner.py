@@ -97,6 +97,9 @@ def write_markdown(results: dict, path: Path) -> None:
         lines += [f"| detector frames/s on {frames} (model input: {d['input_size']} px short side), 1 thread "
                   f"(BatchNorms folded, as on the robot; not folded) | {d['detector_fps_320_1thread']:.1f}"
                   + (f" ({unfolded:.1f})" if unfolded else "") + " | >= 4 |",
+                  *([f"| the same with a taught class (folded; a crop model then embeds "
+                     f"{d.get('detector_crops_per_frame_taught_class', 0)} crops a frame) | {t:.1f} | >= 4 |"]
+                    if (t := d.get("detector_fps_320_1thread_taught_class")) else []),
                   f"| last-layer fine-tuning it/s: cached box-head features / full forward passes | "
                   f"{d['finetune_it_per_s']:.0f} / {d['full_forward_it_per_s']:.1f} | |",
                   "| annotation -> robot-side box of the new class on one of its instances (IoU >= 0.5), s "

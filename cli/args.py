@@ -54,6 +54,13 @@ def train_base(p: argparse.ArgumentParser) -> None:
                         "of the frozen stride-32 map, averaged), added after training with zero weights for the "
                         "base classes; what new classes are learnt from (docs/detector.md). Default 1 with --neck fpn (as good as 3 "
                         "and cheaper on the robot: bench/detector_speed/); 0 = off")
+    p.add_argument("--crop", type=int, default=0, metavar="SIZE",
+                   help="with --semantic: that feature is instead each of the RPN's best --crop-top proposals cropped "
+                        "from the input (--crop-context on each side), resized to SIZE x SIZE and embedded by all of "
+                        "ImageNet MobileNetV2; the robot crops only while a taught class reads it (docs/detector.md, "
+                        "\"Crops\"). 0 = off")
+    p.add_argument("--crop-top", type=int, default=30, help="--crop: proposals a frame that are cropped (the RPN's best)")
+    p.add_argument("--crop-context", type=float, default=0.1, help="--crop: context added on each side, a share of the box")
     p.add_argument("--checkpoint-every", type=int, default=100,
                    help="--neck fpn: save the run's state every this many iterations (OUT.resume)")
     p.add_argument("--resume", action="store_true",

@@ -155,14 +155,17 @@ def _airint(argv):
 
 def test_train_base_fpn_writes_a_checkpoint_and_card(real_data, tmp_path):
     out = tmp_path / "fpn.pt"
-    assert _airint([*SMALL, "--scales", "112", "128", "--semantic", "2", "--out", out]) == 0
+    assert _airint([*SMALL, "--scales", "112", "128", "--semantic", "2", "--crop", "48", "--crop-top", "7",
+                    "--out", out]) == 0
     model = load_checkpoint(out)
     assert model.config.neck == "fpn" and model.config.max_size == round(128 * 4 / 3) and model.config.semantic == 2
+    assert (model.config.crop, model.config.crop_top) == (48, 7)
     assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
     assert not last_layer(model).cls_weight[:, last_layer(model).split:].any()  # nothing trained reads it
     card = (tmp_path / "fpn.md").read_text()
     assert f"`{model_id(model)}`" in card and "feature pyramid" in card and "--neck fpn" in card
     assert "--semantic 2" in card and "ImageNet feature" in card
+    assert "--crop 48 --crop-top 7 --crop-context 0.1" in card and "read from crops" in card
     assert "12 training copies" in card  # 3 photos x 2 scales x (plain, mirrored)
     assert not list(tmp_path.glob("*.resume")) and not list(tmp_path.glob("*.partial"))
 
@@ -197,8 +200,12 @@ def test_bad_semantic_flags_and_a_missing_or_torn_resume_state_are_refused(real_
     out = tmp_path / "fpn.pt"
     with pytest.raises(SystemExit, match="--semantic must be"):  # before any training, not after it
         _airint([*SMALL, "--no-eval", "--semantic", "99", "--out", out])
-    with pytest.raises(SystemExit, match="--semantic are for --neck fpn"):
+    with pytest.raises(SystemExit, match="--crop are for --neck fpn"):
         _airint(["train-base", "--semantic", "3", "--max-images", "2", "--out", out])
+    with pytest.raises(SystemExit, match="--crop needs --semantic"):
+        _airint([*SMALL, "--no-eval", "--semantic", "0", "--crop", "64", "--out", out])
+    with pytest.raises(SystemExit, match="--crop needs"):
+        _airint([*SMALL, "--no-eval", "--crop", "8", "--out", out])
     assert not out.exists()
     with pytest.raises(SystemExit, match="no interrupted run"):
         _airint([*SMALL, "--no-eval", "--resume", "--out", out])
@@ -323,3 +330,92 @@ def test_semantic_features_reach_the_cache_the_imprint_and_the_robot(tmp_path):
 def test_bad_semantic_configs_are_refused(change, message):
     with pytest.raises(ValueError, match=message):
         build_detector(["a"], 1, dataclasses.replace(FPN, **{"semantic": 2, **change}), backbone_weights=None)
+
+
+# ---------------------------------------------------------------------------------------------
+# Crop models: the ImageNet part is each of the RPN's best proposals cropped and embedded alone
+# (DetectorConfig.crop)
+# ---------------------------------------------------------------------------------------------
+def _crop_model(seed=5, top=4, size=32):
+    from shared.detection.model import add_crop, add_semantic
+
+    torch.manual_seed(seed)
+    plain = build_detector(["a", "b"], 2, FPN, backbone_weights=None).eval()
+    with torch.no_grad():  # a random MobileNetV2's embeddings are ~1e-9, below fp16 (the cache): lift them
+        plain.backbone.features[-1][1].bias.add_(0.5)
+    return plain, add_crop(add_semantic(plain, 1), size, top, 0.1)
+
+
+def test_add_crop_keeps_the_base_detections_and_crops_only_the_best_proposals(tmp_path):
+    from shared.detection.model import CropRoIPool, add_crop, sync_crop_need
+
+    plain, crop = _crop_model()
+    pool = crop.roi_heads.box_roi_pool
+    assert isinstance(pool, CropRoIPool) and pool.top == 4 and crop.config.crop == 32
+    img = _photo()
+    before, after = detect(plain, img, 0.0), detect(crop, img, 0.0)
+    assert before and len(before) == len(after)
+    for x, y in zip(before, after):  # base rows are zero on the crop part: the same detections
+        assert x.label == y.label and abs(x.score - y.score) < 1e-5 and np.allclose(x.box, y.box, atol=1e-3)
+    assert len({model_id(plain), model_id(crop)}) == 2
+    # the first `top` proposals get their crop's embedding, the others zeros; crop_rows picks rows
+    x = torch.as_tensor(img[:, :, ::-1].copy()).permute(2, 0, 1).float() / 255
+    il, _ = crop.transform([x])
+    fm = crop.backbone(il.tensors)
+    assert "image" in fm and "semantic" not in fm  # block 18 runs on the crops, not on the frame
+    boxes = torch.tensor([[10., 10, 60, 50], [0, 0, 127, 127], [30, 40, 90, 100], [5, 5, 20, 30], [50, 20, 120, 90],
+                          [60, 60, 100, 100]])
+    _, sem = pool(fm, [boxes], il.image_sizes)
+    assert (sem[:4].norm(dim=1) > 0).all() and (sem[4:] == 0).all()
+    one = pool.embed(il.tensors[:1], boxes[2:3], il.image_sizes[0])
+    assert torch.allclose(sem[2], one[0], atol=1e-5)  # each crop is embedded on its own
+    _, picked = pool(fm, [boxes], il.image_sizes, crop_rows=[[5]])
+    assert (picked[:5] == 0).all() and torch.allclose(picked[5], pool.embed(il.tensors[:1], boxes[5:6],
+                                                                               il.image_sizes[0])[0], atol=1e-5)
+    # nothing reads the part until a class is taught: the crops are skipped, the detections the same
+    assert not sync_crop_need(crop)
+    assert [d.score for d in detect(crop, img, 0.0)] == pytest.approx([d.score for d in after], abs=1e-6)
+    again = load_checkpoint(save_checkpoint(crop, tmp_path / "crop.pt"), backbone_weights=None)
+    assert again.config == crop.config and isinstance(again.roi_heads.box_roi_pool, CropRoIPool)
+    with pytest.raises(ValueError, match="already reads crops"):
+        add_crop(crop)
+    with pytest.raises(ValueError, match="needs a model with semantic"):
+        add_crop(plain)
+
+
+def test_a_taught_class_reads_the_crops_in_the_cache_the_eval_and_on_the_robot(tmp_path):
+    """The fine-tuning cache crops the image's best proposals and its boxes; an imprinted class makes
+    the detector embed crops again; the eval cache gives the full forward pass's detections."""
+    import cv2
+
+    from shared.detection.data import LabelledImage, build_eval_cache, predict_from_cache
+    from shared.detection.fewshot import cache_image, imprint
+    from shared.detection.model import sync_crop_need
+
+    _, crop = _crop_model(top=3)
+    img = _photo()
+    c = cache_image(crop, img, np.array([[40, 30, 110, 80]], np.float32), ["ray"])
+    rep = FPN.representation_size
+    sem = c.features[:, rep:].float().norm(dim=1)
+    assert (sem[:3] > 0).all() and (sem[3:-1] == 0).all() and sem[-1] > 0  # best 3 proposals + the box
+    pred = last_layer(crop)
+    imprint(pred, "ray", c.gt_features("ray"), c.background_features())
+    assert sync_crop_need(crop) and "ray" in pred.class_names
+    path = tmp_path / "p.png"
+    cv2.imwrite(str(path), img)
+    im = LabelledImage(path, 160, 120, np.zeros((0, 4), np.float32), [])
+    det = predict_from_cache(crop, build_eval_cache(crop, [im], progress=False))[0]
+    with torch.inference_mode():
+        full = crop([torch.from_numpy(img[:, :, ::-1].copy()).permute(2, 0, 1).float() / 255])[0]
+    ray = pred.slot_of("ray")
+    assert (full["labels"] == ray).any()  # the imprinted class scores on its own image's crops
+    assert torch.allclose(det["boxes"], full["boxes"], atol=1e-3) and torch.allclose(det["scores"], full["scores"], atol=1e-4)
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(crop=16), "crop needs"), (dict(crop=300), "crop needs"), (dict(crop=64, crop_top=0), "crop needs"),
+    (dict(crop=64, crop_context=2.0), "crop needs"), (dict(crop=64, semantic=0), "crop needs"),
+])
+def test_bad_crop_configs_are_refused(change, message):
+    with pytest.raises(ValueError, match=message):
+        build_detector(["a"], 1, dataclasses.replace(FPN, **{"semantic": 1, **change}), backbone_weights=None)

@@ -27,7 +27,7 @@ import torch
 
 from shared.detection.data import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
                             predict_from_cache, transformed_input)
-from shared.detection.model import (MAX_SEMANTIC, DetectorConfig, add_semantic, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
+from shared.detection.model import (MAX_CROP, MAX_SEMANTIC, MIN_CROP, DetectorConfig, add_crop, add_semantic, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
                              run_blocks, save_checkpoint, set_pca_reduction, stored_key)
 from shared.paths import aquarium_dir
 from training.loop import lr_schedule, take_step
@@ -112,6 +112,10 @@ def train(args) -> dict:
         args.semantic = 1 if args.neck == "fpn" else 0
     if not 0 <= args.semantic <= MAX_SEMANTIC:  # refused now, not after the training it would follow
         raise SystemExit(f"--semantic must be 0 (off) or a RoIAlign size 1..{MAX_SEMANTIC}, got {args.semantic}")
+    if args.crop and not (args.semantic and MIN_CROP <= args.crop <= MAX_CROP and args.crop_top >= 1
+                          and 0 <= args.crop_context <= 1):
+        raise SystemExit(f"--crop needs --semantic, a size {MIN_CROP}..{MAX_CROP}, --crop-top >= 1 and --crop-context "
+                         f"in [0, 1] (got --crop {args.crop} --crop-top {args.crop_top} --crop-context {args.crop_context})")
     if args.neck == "fpn":
         if args.init or args.tune_from or args.reduce != "pca" or args.joint:
             raise SystemExit("--neck fpn trains in one stage on the frozen ImageNet maps: no --init, --tune-from, "
@@ -123,10 +127,13 @@ def train(args) -> dict:
         if args.semantic:  # nothing trained reads it: added after training (its base rows are zero)
             model = add_semantic(model, args.semantic)
             result["semantic"] = args.semantic
+        if args.crop:  # where that feature comes from: crops of the input (no parameters either)
+            model = add_crop(model, args.crop, args.crop_top, args.crop_context)
+            result.update(crop=args.crop, crop_top=args.crop_top, crop_context=args.crop_context)
         result.update(_run_facts(args, base, dataset, train_imgs, all_names))
         return finish(model, result, args, dataset, base, log_file)
-    if args.resume or args.scales or args.semantic:
-        raise SystemExit("--resume, --scales and --semantic are for --neck fpn")
+    if args.resume or args.scales or args.semantic or args.crop:
+        raise SystemExit("--resume, --scales, --semantic and --crop are for --neck fpn")
     if args.tune_from and not args.init:
         raise SystemExit("--tune-from is a second stage: give the first stage's checkpoint with --init")
     if args.init:
@@ -265,7 +272,9 @@ def stage_command(r: dict) -> str:
                 f"--fpn-channels {r['fpn_channels']} --scales {' '.join(map(str, r['scales']))} "
                 f"--color-jitter {r['color_jitter']} --iters {r['iters']} --batch {r['batch']} "
                 f"--optimizer {r['optimizer']} --lr {r['lr']} --schedule {r['schedule']}{drop}"
-                f"{' --semantic %d' % r['semantic'] if r.get('semantic') else ''} --threads {r['threads']}")
+                f"{' --semantic %d' % r['semantic'] if r.get('semantic') else ''}"
+                f"{' --crop %d --crop-top %d --crop-context %g' % (r['crop'], r['crop_top'], r['crop_context']) if r.get('crop') else ''}"
+                f" --threads {r['threads']}")
     if r.get("tune_from"):
         return (f"airint train-base --init STAGE1.pt --tune-from {r['tune_from']} --schedule {r['schedule']} "
                 f"--iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']}{drop} "
@@ -295,7 +304,12 @@ def semantic_text(r: dict) -> str:
     return (f"\nThe last layer also reads each RoI's ImageNet feature (`--semantic {r['semantic']}`: MobileNetV2's own\n"
             f"1280-channel last layer on the stride-32 map, RoIAligned {r['semantic']}x{r['semantic']} and averaged; "
             f"each part L2-normalised\non its own). Nothing was trained on it: the background and base rows are zero "
-            f"there, so they score\nas the pyramid model alone; the classes learnt later use it.")
+            f"there, so they score\nas the pyramid model alone; the classes learnt later use it."
+            + (f"\nThat feature is read from crops (`--crop {r['crop']} --crop-top {r['crop_top']} --crop-context "
+               f"{r['crop_context']:g}`): each of the RPN's\nbest {r['crop_top']} proposals of a frame, grown by "
+               f"{100 * r['crop_context']:.0f} % on each side, is cut out of the input, resized to {r['crop']}x{r['crop']} px "
+               f"and embedded by all of\nImageNet MobileNetV2 (average-pooled); the other proposals get zeros there. The "
+               f"robot crops only while\na taught class reads the part." if r.get("crop") else ""))
 
 
 def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:

@@ -18,7 +18,8 @@ import time
 import zenoh
 
 from shared.wire.bus import LatestSlot, Mailbox, RateMeter, declare_publisher, subscribe
-from shared.detection.model import detect, fold_batchnorm, last_layer, load_checkpoint, model_id, set_test_proposals
+from shared.detection.model import (detect, fold_batchnorm, last_layer, load_checkpoint, model_id, set_test_proposals,
+                                    sync_crop_need)
 from shared.detection.headsync import HeadRejected, apply_head
 from shared.wire.protocol import Detections, HeadUpdate, Keys, ProtocolError, TrainerStatus, decode
 from services.robot.camera import decode_frame
@@ -40,6 +41,8 @@ class OnboardDetector:
         # frozen features: their BatchNorms fold into the convs, about 6 % off every frame; the
         # model id stays, so the trainer's heads still apply (shared.detection.model.fold_batchnorm)
         fold_batchnorm(self.model)
+        # a crop model embeds crops only while a taught class reads them: none before the first head
+        self.crops = sync_crop_need(self.model)
         self.base_classes = set(last_layer(model).class_names)
         self.score_thresh = score_thresh
         self.head_version = 0
@@ -71,6 +74,7 @@ class OnboardDetector:
             self.last_reject = str(e)
             return False
         self.head_version = msg.version
+        self.crops = sync_crop_need(self.model)
         self.head_applied_at = time.time()
         self.heads_applied += 1
         log.info("head v%d applied: classes %s", msg.version, last_layer(self.model).class_names)
@@ -96,7 +100,8 @@ class OnboardDetector:
     def counters(self) -> dict:
         return {"frames_detected": self.frames, "head_version": self.head_version,
                 "head_applied_at": self.head_applied_at, "heads_applied": self.heads_applied,
-                "heads_rejected": self.heads_rejected, "head_bytes": self.head_bytes, "proposals": self.proposals, "bad_messages": self.bad.total, "model_id": self.model_id,
+                "heads_rejected": self.heads_rejected, "head_bytes": self.head_bytes, "proposals": self.proposals,
+                "crops": self.crops, "bad_messages": self.bad.total, "model_id": self.model_id,
                 **{f"bad_{k}": v for k, v in self.bad.counts.items()}}
 
 

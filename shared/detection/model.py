@@ -84,10 +84,17 @@ class DetectorConfig:
     max_size: int = 0                  # 0: square input_size x input_size; > 0: short side input_size, long <= max_size
     semantic: int = 0                  # neck "fpn": > 0 = the last layer also sees each RoI's ImageNet 1280-d
                                        # feature (block 18 at stride 32, RoIAligned semantic x semantic, averaged)
+    crop: int = 0                      # semantic models: > 0 = that feature is instead the RoI cropped from the
+                                       # input (crop_context added on each side), resized to crop x crop and
+                                       # embedded by all of ImageNet MobileNetV2, for the first crop_top
+                                       # proposals of a frame (the RPN's best); zero for the rest (CropRoIPool)
+    crop_top: int = 30
+    crop_context: float = 0.1
 
     # Fields added after the first checkpoints, with the values that build the model those had: they
     # are left out of to_dict() (so of the model id) at those values, and older models keep their id.
-    LATER_FIELDS: ClassVar[dict] = {"neck": "single", "fpn_channels": 128, "max_size": 0, "semantic": 0}
+    LATER_FIELDS: ClassVar[dict] = {"neck": "single", "fpn_channels": 128, "max_size": 0, "semantic": 0,
+                                    "crop": 0, "crop_top": 30, "crop_context": 0.1}
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()
@@ -171,10 +178,11 @@ class FPNBackbone(nn.Module):
     ``fpn`` the trained part; the output has the levels ``"0"``, ``"1"``, ``"2"`` and ``"pool"``.
     """
 
-    def __init__(self, features: nn.Sequential, out_channels: int = 128, semantic: bool = False):
+    def __init__(self, features: nn.Sequential, out_channels: int = 128, semantic: bool = False, crop: bool = False):
         super().__init__()
         self.features = features
         self.semantic = bool(semantic)
+        self.crop = bool(crop)  # the input goes out under IMAGE for CropRoIPool; block 18 is not run on the frame
         with torch.no_grad():
             chans = [m.shape[1] for m in self._taps(features.eval(), torch.zeros(1, 3, 64, 64)).values()]
         self.fpn = FeaturePyramidNetwork(chans, out_channels, extra_blocks=LastLevelMaxPool())
@@ -199,7 +207,9 @@ class FPNBackbone(nn.Module):
         # rounding, and every later layer follows the layout by itself
         taps = self.taps(x.contiguous(memory_format=torch.channels_last))
         out = self.fpn(taps)
-        if self.semantic:  # ImageNet's own last layer on the stride-32 map: what its classes were read from
+        if self.crop:
+            out[IMAGE] = x
+        elif self.semantic:  # ImageNet's own last layer on the stride-32 map: what its classes were read from
             out[SEMANTIC] = self.features[len(self.features) - 1](taps[FPN_TAPS[max(FPN_TAPS)]])
         return out
 
@@ -207,15 +217,21 @@ class FPNBackbone(nn.Module):
 #: Key of the ImageNet 1280-channel map in the backbone's output (``semantic`` models): read by the
 #: RoI pool for the last layer, never by the RPN.
 SEMANTIC = "semantic"
+#: Key of the normalised input image in a crop model's backbone output (:class:`CropRoIPool` crops it).
+IMAGE = "image"
+#: Keys of a backbone's output that are not pyramid levels (the RPN skips them).
+NOT_LEVELS = (SEMANTIC, IMAGE)
 #: Largest RoIAlign size of the semantic feature (the stride-32 map of a 448-px input is 14 cells high).
 MAX_SEMANTIC = 14
+#: Crop sizes a crop model may use (px): MobileNetV2 needs 32 for one stride-32 cell.
+MIN_CROP, MAX_CROP = 32, 224
 
 
 class PyramidRPN(RegionProposalNetwork):
-    """torchvision's RPN over the pyramid levels only (the semantic map is not an anchor level)."""
+    """torchvision's RPN over the pyramid levels only (the semantic map and the image are not anchor levels)."""
 
     def forward(self, images, features, targets=None):
-        return super().forward(images, OrderedDict((k, v) for k, v in features.items() if k != SEMANTIC), targets)
+        return super().forward(images, OrderedDict((k, v) for k, v in features.items() if k not in NOT_LEVELS), targets)
 
 
 class SemanticRoIPool(nn.Module):
@@ -233,6 +249,74 @@ class SemanticRoIPool(nn.Module):
         pooled = self.levels(features, proposals, image_shapes)
         sem = fast_roi_align(features[SEMANTIC], proposals, self.size, 1.0 / self.stride, sampling_ratio=2, aligned=True)
         return pooled, sem.mean((2, 3))
+
+
+class CropRoIPool(nn.Module):
+    """The pyramid's RoIAlign, plus each RoI's ImageNet feature taken from a crop of the input.
+
+    The first ``top`` RoIs of each image (the RPN's best: its proposals come sorted by objectness),
+    or the rows ``crop_rows`` names, are cut out of the normalised input with ``context`` of their
+    size added on each side, resampled to ``size x size`` (RoIAlign on the image itself, bilinear)
+    and embedded by every block of the frozen ImageNet MobileNetV2 ``features``, average-pooled:
+    the 1280-d embedding of the object on its own, which ranks new classes 2-3x better than the
+    same features read off the whole frame (bench/probe_crop_reembed/). The other RoIs get zeros
+    there, so a new class is scored on them by the box head's part alone; base and background rows
+    are zero on this part, so they score exactly as without it. ``wanted = False`` (no row reads
+    the part: :func:`sync_crop_need`) skips the crops and returns zeros, unless ``crop_rows`` names
+    rows (the fine-tuning and eval caches always crop). No parameters.
+    """
+
+    def __init__(self, levels: MultiScaleRoIAlign, features: nn.Sequential, size: int, top: int, context: float):
+        super().__init__()
+        self.levels, self.size, self.top, self.context = levels, int(size), int(top), float(context)
+        self.wanted = True
+        self._features = [features]  # a plain list: the backbone owns these weights (no second state key)
+
+    def crop_boxes(self, boxes: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+        """``boxes`` grown by the context on each side, clipped to the image (before padding)."""
+        h, w = image_size
+        wh = (boxes[:, 2:] - boxes[:, :2]).clamp_min(1.0) * self.context
+        out = torch.cat([boxes[:, :2] - wh, boxes[:, 2:] + wh], 1)
+        out[:, 0::2] = out[:, 0::2].clamp(0, w)
+        out[:, 1::2] = out[:, 1::2].clamp(0, h)
+        out[:, 2:] = torch.maximum(out[:, 2:], out[:, :2] + 1.0)
+        return out
+
+    def embed(self, image: torch.Tensor, boxes: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+        """(N, 1280) embeddings of ``boxes`` (the input's pixels) of one normalised image (1, 3, H, W)."""
+        from torchvision.ops import roi_align
+
+        if not len(boxes):
+            return image.new_zeros(0, self._features[0][-1][0].out_channels)
+        crops = roi_align(image, [self.crop_boxes(boxes.to(image.dtype), image_size)], self.size, 1.0, 2, True)
+        return self._features[0](crops.contiguous(memory_format=torch.channels_last)).mean((2, 3))
+
+    def forward(self, features, proposals, image_sizes, crop_rows=None):
+        pooled = self.levels(features, proposals, image_sizes)
+        dim = self._features[0][-1][0].out_channels
+        sem = pooled.new_zeros(sum(len(p) for p in proposals), dim)
+        if not self.wanted and crop_rows is None:  # rows named explicitly (the caches) are always cropped
+            return pooled, sem
+        image, start = features[IMAGE], 0
+        for b, (boxes, size) in enumerate(zip(proposals, image_sizes)):
+            rows = (torch.arange(min(self.top, len(boxes))) if crop_rows is None
+                    else torch.as_tensor(crop_rows[b], dtype=torch.long))
+            if len(rows):
+                sem[start + rows] = self.embed(image[b:b + 1], boxes[rows], size).to(sem.dtype)
+            start += len(boxes)
+        return pooled, sem
+
+
+def sync_crop_need(model: FasterRCNN) -> bool:
+    """A crop model embeds crops only while some used row of its last layer reads them (a taught
+    class); returns whether it does. Call after the last layer changes (the robot: after a head)."""
+    pool = model.roi_heads.box_roi_pool
+    if not isinstance(pool, CropRoIPool):
+        return False
+    pred = last_layer(model)
+    with torch.no_grad():
+        pool.wanted = bool((pred.cls_weight[pred.active][:, pred.split:] != 0).any())
+    return pool.wanted
 
 
 class SemanticBoxHead(TwoMLPHead):
@@ -496,7 +580,12 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
         raise ValueError(f"neck 'fpn' takes one anchor size per level: {levels} sizes, got {list(cfg.anchor_sizes)}")
     if not 0 <= cfg.semantic <= MAX_SEMANTIC:
         raise ValueError(f"semantic must be 0 (off) or a RoIAlign size 1..{MAX_SEMANTIC}, got {cfg.semantic}")
-    backbone = FPNBackbone(features, cfg.fpn_channels, semantic=bool(cfg.semantic))
+    if cfg.crop and not (cfg.semantic and MIN_CROP <= cfg.crop <= MAX_CROP and cfg.crop_top >= 1
+                         and 0 <= cfg.crop_context <= 1):
+        raise ValueError(f"crop needs semantic features, a crop size {MIN_CROP}..{MAX_CROP} px, crop_top >= 1 and "
+                         f"crop_context in [0, 1] (got crop {cfg.crop}, crop_top {cfg.crop_top}, "
+                         f"crop_context {cfg.crop_context}, semantic {cfg.semantic})")
+    backbone = FPNBackbone(features, cfg.fpn_channels, semantic=bool(cfg.semantic), crop=bool(cfg.crop))
     anchors = AnchorGenerator(sizes=tuple((s,) for s in cfg.anchor_sizes),
                               aspect_ratios=(tuple(cfg.aspect_ratios),) * levels)
     roi_pool = PyramidRoIAlign(featmap_names=list(FPN_TAPS.values()), output_size=cfg.roi_output_size,
@@ -508,7 +597,9 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     predictor = CosineBoxPredictor(rep + sem, class_names, novel_capacity, cfg.cosine_scale, split=rep if sem else 0)
     model = _assemble(backbone, anchors, roi_pool, box_head, predictor, cfg)
     model.rpn.__class__ = PyramidRPN  # same parameters and keys; it skips the semantic map
-    if cfg.semantic:  # FasterRCNN accepts only a MultiScaleRoIAlign as the pool, so it is wrapped afterwards
+    if cfg.crop:  # FasterRCNN accepts only a MultiScaleRoIAlign as the pool, so it is wrapped afterwards
+        model.roi_heads.box_roi_pool = CropRoIPool(roi_pool, features, cfg.crop, cfg.crop_top, cfg.crop_context)
+    elif cfg.semantic:
         model.roi_heads.box_roi_pool = SemanticRoIPool(roi_pool, cfg.semantic)
     return model
 
@@ -548,6 +639,35 @@ def add_semantic(model: FasterRCNN, size: int = 1) -> FasterRCNN:
     pred.active = old.active.clone()
     pred.slot_names = list(old.slot_names)
     new.roi_heads.box_predictor = pred
+    new.tuned_from = int(getattr(model, "tuned_from", 0))
+    new.meta = dict(getattr(model, "meta", {}))
+    return new.train(model.training)
+
+
+def add_crop(model: FasterRCNN, size: int = 96, top: int = 30, context: float = 0.1) -> FasterRCNN:
+    """A semantic model whose ImageNet part is read from crops of the input (``DetectorConfig.crop``).
+
+    The same trained weights and last layer (its base and background rows are zero on that part,
+    so they score as before); only where the part comes from changes, and so the model id. A head
+    trained on the model before does not apply to it: its new classes read the other feature.
+    """
+    from dataclasses import replace
+
+    cfg = model.config
+    if not cfg.semantic:
+        raise ValueError("add_crop needs a model with semantic features (train-base --semantic, add_semantic)")
+    if cfg.crop:
+        raise ValueError(f"the model already reads crops (size {cfg.crop})")
+    new = build_detector([], novel_capacity=0, config=replace(cfg, crop=int(size), crop_top=int(top),
+                                                              crop_context=float(context)),
+                         backbone_weights=model.backbone.features)
+    new.roi_heads.box_predictor = last_layer(new).__class__(last_layer(model).in_features, [], 0,
+                                                            last_layer(model).scale, last_layer(model).split)
+    pred = last_layer(new)
+    old = last_layer(model)
+    pred.grow(old.num_slots - pred.num_slots)
+    pred.slot_names = list(old.slot_names)
+    new.load_state_dict(model.state_dict())  # the same keys and shapes: the crops add no parameters
     new.tuned_from = int(getattr(model, "tuned_from", 0))
     new.meta = dict(getattr(model, "meta", {}))
     return new.train(model.training)
