@@ -20,7 +20,7 @@ from services.annotator_ui.publisher import FeedbackSync, Redelivery, ZenohPubli
 from services.annotator_ui.routers import LiveSettings
 from services.base import inbox
 from services.base.store import Store
-from tests.badinput import bad_payloads
+from tests.badinput import OVERSIZED, bad_payloads
 from tests.basestation import base_cfg, make_scene
 
 pytestmark = pytest.mark.zenoh
@@ -172,14 +172,23 @@ def test_malformed_messages_on_every_key_are_survived(base):
     trainer_bad = bad_payloads(protocol.TrainerStatus(time.time(), "idle").encode())
     for payload in scene_key_bad.values():
         put(base.robot, KEYS.scene(ROBOT, 1), payload, "scene")
-    # The status keys' own QoS (DROP: such a put never blocks). A known flake, cause not pinned down
-    # (2026-12-20: failed in 2 of 3 clean-clone .ci/runs and 1 of 3 local runs, passes alone): once
-    # the counts fell short, once scene 7 was never acked while the bad token went and came (a
-    # session closed and reopened). Sending these 9 MiB puts reliably (BLOCK) did not help.
-    for payload in status_bad.values():
-        put(base.robot, KEYS.status(ROBOT), payload, "status")
-    for payload in trainer_bad.values():
-        put(base.robot, KEYS.trainer_status(), payload, "status")
+    # The status keys' QoS is DROP: zenoh may drop such a put while its priority's queue is full, and
+    # a 9 MiB put fills it for a while. Put back to back, the small bad statuses behind it were lost
+    # under load (2026-12-20: reproduced 1 run in 8 beside two busy cores: bad_status 5 of 6, no
+    # bad_trainer_status at all, the scenes all there). So each key's small bad payloads go first and
+    # are counted, then its 9 MiB one goes reliably (BLOCK, the same priority) and is counted.
+    counted = {}
+    for key, name, bad in ((KEYS.status(ROBOT), "bad_status", status_bad),
+                           (KEYS.trainer_status(), "bad_trainer_status", trainer_bad)):
+        small = [b for b in bad.values() if b is not OVERSIZED]
+        assert len(small) == len(bad) - 1
+        for payload in small:
+            put(base.robot, key, payload, "status")
+        counted[name] = len(small)
+        assert wait_until(lambda: base.inbox_counters().get(name) == counted[name], 10), (name, base.inbox_counters())
+        base.robot.put(key, OVERSIZED, priority=zenoh.Priority.DATA, congestion_control=zenoh.CongestionControl.BLOCK)
+        counted[name] += 1
+        assert wait_until(lambda: base.inbox_counters().get(name) == counted[name], 10), (name, base.inbox_counters())
     put(base.robot, "airint/robot1/scene/not-a-number", make_scene(ROBOT, 1).encode(), "scene")
     put(base.robot, KEYS.scene(ROBOT, 99), make_scene(ROBOT, 1).encode(), "scene")   # key and message disagree
     base.send(make_scene(ROBOT, 7))                                                     # and then a good one
