@@ -21,7 +21,7 @@ clean:
 # threads), its last layer also reading the ImageNet features (--semantic 1).
 # Interrupted? Run it again with RESUME=--resume: it continues from models/base/aquarium-mnv2-fpn.pt.resume.
 base-model: setup
-	mkdir -p var && OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --neck fpn --input-size 448 --scales 384 448 512 --iters 1500 --batch 4 --optimizer adamw --lr 0.001 --schedule cosine --semantic 1 --threads 2 --out models/base/aquarium-mnv2-fpn.pt --log-file var/base-model.log $(RESUME)
+	mkdir -p var && OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 .venv/bin/airint train-base --neck fpn --input-size 448 --scales 384 448 512 --iters 1500 --batch 4 --optimizer adamw --lr 0.001 --schedule cosine --semantic 1 --crop 96 --crop-top 30 --threads 2 --out models/base/aquarium-mnv2-fpn.pt --log-file var/base-model.log $(RESUME)
 
 # The single-map model, the default until 2026-12-17 (models/base/aquarium-mnv2-single.pt + .md), in two stages:
 # heads on frozen ImageNet features (~13 min on 2 CPU threads), then the last MobileNetV2 stage with them (~21 min).

@@ -2,6 +2,7 @@
 (``airint train-base --neck fpn``: cached frozen maps, resumable)."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -216,7 +217,7 @@ def test_bad_semantic_flags_and_a_missing_or_torn_resume_state_are_refused(real_
         _airint([*SMALL, "--no-eval", "--tune-from", "14", "--out", out])
 
 
-def test_committed_default_model_is_the_semantic_pyramid_its_card_describes():
+def test_committed_default_model_is_the_semantic_crop_pyramid_its_card_describes():
     """models/base/aquarium-mnv2-fpn.pt (`make base-model`), the default: loads on the CPU, is what its card says."""
     import hashlib
     import re
@@ -235,6 +236,7 @@ def test_committed_default_model_is_the_semantic_pyramid_its_card_describes():
     assert base_checkpoint() == ckpt
     model = load_checkpoint(ckpt)
     assert model.config.neck == "fpn" and model.config.semantic == 1 and f"`{model_id(model)}`" in card
+    assert (model.config.crop, model.config.crop_top) == (96, 30)  # the ImageNet part read from crops
     assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
     ap50 = float(re.search(r"mean \*\*\d+\.\d / (\d+\.\d)\*\*", card).group(1))
     assert ap50 >= 45.0  # the frozen-backbone probe's 45.3, within its rounding
@@ -419,3 +421,21 @@ def test_a_taught_class_reads_the_crops_in_the_cache_the_eval_and_on_the_robot(t
 def test_bad_crop_configs_are_refused(change, message):
     with pytest.raises(ValueError, match=message):
         build_detector(["a"], 1, dataclasses.replace(FPN, **{"semantic": 1, **change}), backbone_weights=None)
+
+
+def test_the_robot_crops_once_a_head_teaches_a_class_and_says_so_in_its_status():
+    from services.robot.detector import OnboardDetector
+    from shared.detection.fewshot import cache_image, imprint
+    from shared.detection.headsync import head_message
+    from shared.wire.protocol import Status, decode, encode
+
+    _, crop = _crop_model(top=3)
+    robot = OnboardDetector(copy.deepcopy(crop), "r1", 0.0)
+    assert robot.counters()["crops"] == 0 and not robot.model.roi_heads.box_roi_pool.wanted
+    c = cache_image(crop, _photo(), np.array([[40, 30, 110, 80]], np.float32), ["ray"])
+    pred = copy.deepcopy(last_layer(crop))
+    imprint(pred, "ray", c.gt_features("ray"), c.background_features())
+    assert robot.on_head("airint/model/head", encode(head_message(pred, 1, robot.model_id)))
+    assert robot.counters()["crops"] == 1 and robot.model.roi_heads.box_roi_pool.wanted
+    status = Status("r1", "detector", 1.0, 1.0, robot.counters())  # the counters go out as the service's status
+    assert decode(Status, encode(status)).counters["crops"] == 1
