@@ -218,6 +218,9 @@ def bench_detector(quick: bool = False) -> dict:
         # the robot's detector folds the BatchNorms into the convs (shared.detection.model.fold_batchnorm)
         robot_model = copy.deepcopy(model)
         fold_batchnorm(robot_model)
+        # as the robot does (OnboardDetector): a crop model crops only once a class is taught
+        sync_crop_need(robot_model)
+        sync_crop_need(model)
         from shared.config import load_config
 
         cam = load_config(env={}).camera  # the robot's detector sees the camera's frames, not the photos

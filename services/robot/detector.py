@@ -101,7 +101,7 @@ class OnboardDetector:
         return {"frames_detected": self.frames, "head_version": self.head_version,
                 "head_applied_at": self.head_applied_at, "heads_applied": self.heads_applied,
                 "heads_rejected": self.heads_rejected, "head_bytes": self.head_bytes, "proposals": self.proposals,
-                "crops": self.crops, "bad_messages": self.bad.total, "model_id": self.model_id,
+                "crops": int(self.crops), "bad_messages": self.bad.total, "model_id": self.model_id,
                 **{f"bad_{k}": v for k, v in self.bad.counts.items()}}
 
 
