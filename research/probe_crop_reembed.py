@@ -1,7 +1,9 @@
 """Research probe: would re-embedding the proposals as crops teach a new class better from 1-3 boxes?
 
-Not part of the product (docs/detector.md, "Novel classes that keep what ImageNet knows", the
-"Next to try" of its status). The default model's last layer reads each RoI's box-head feature
+Not part of the product (docs/detector.md, "Novel classes that keep what ImageNet knows"). It led
+to the crop models ("Crops"), the default since 2026-12-20, whose last layer reads crops itself;
+it compared against the 2026-12-18 default (``git show 1ee8fe2:models/base/aquarium-mnv2-fpn.pt``,
+``--checkpoint``), whose last layer reads each RoI's box-head feature
 and its ImageNet feature RoI-averaged on the frame's stride-32 map; on oracle boxes a crop of the
 box re-embedded on its own by the same ImageNet MobileNetV2 ranks a new class better
 (docs/detector.md). This probe measures that on the detector's own proposals, so the choice is
