@@ -233,8 +233,8 @@ def bench_detector(quick: bool = False) -> dict:
         out["detector_fps_320_1thread"] = round(folded, 2)
         out["detector_fps_320_1thread_unfolded"] = round(plain, 2)
         out["detector_fps_320_1thread_taught_class"] = round(with_class, 2)
-        out["detector_crops_per_frame_taught_class"] = int(getattr(taught.roi_heads.box_roi_pool, "top", 0)) \
-            if sync_crop_need(taught) else 0
+        pool = taught.roi_heads.box_roi_pool  # _with_taught_class switched its crops on if it reads them
+        out["detector_crops_per_frame_taught_class"] = pool.top if getattr(pool, "wanted", False) else 0
         cached, full = bench_finetune(model, shots + held, 50 if quick else 200)
         out["finetune_it_per_s"] = round(cached, 1)
         out["full_forward_it_per_s"] = round(full, 2)

@@ -31,6 +31,7 @@ with the same id.
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 from collections import OrderedDict
@@ -661,12 +662,7 @@ def add_crop(model: FasterRCNN, size: int = 96, top: int = 30, context: float = 
     new = build_detector([], novel_capacity=0, config=replace(cfg, crop=int(size), crop_top=int(top),
                                                               crop_context=float(context)),
                          backbone_weights=model.backbone.features)
-    new.roi_heads.box_predictor = last_layer(new).__class__(last_layer(model).in_features, [], 0,
-                                                            last_layer(model).scale, last_layer(model).split)
-    pred = last_layer(new)
-    old = last_layer(model)
-    pred.grow(old.num_slots - pred.num_slots)
-    pred.slot_names = list(old.slot_names)
+    new.roi_heads.box_predictor = copy.deepcopy(last_layer(model))  # the same last layer, slots and all
     new.load_state_dict(model.state_dict())  # the same keys and shapes: the crops add no parameters
     new.tuned_from = int(getattr(model, "tuned_from", 0))
     new.meta = dict(getattr(model, "meta", {}))
