@@ -111,6 +111,9 @@ def eval_fsod(p: argparse.ArgumentParser) -> None:
                         "fine-tuned on its shots (the TFA baseline always fine-tunes it, as in the paper)")
     p.add_argument("--score-thresh", type=float, default=0.5,
                    help="the robot's score threshold (detector.score_thresh) for the images-hit / false-alarm columns")
+    p.add_argument("--base-pool", type=int, default=0, metavar="N",
+                   help="AirInteraction: its base images are an N-shot set of each base class cached before the clock "
+                        "starts, as the trainer's pool (trainer.base_shots); 0 = the run's own K-shot set, charged")
     p.add_argument("--methods", default="tfa,air,imprint", help="comma-separated subset of tfa, air, imprint")
     p.add_argument("--json", default=None, help="write all results here")
     p.add_argument("--plot", default=None, help="write the AP-over-time figure (PNG) here")

@@ -8,6 +8,10 @@ every method fine-tunes with (against forgetting). Methods, each given the same 
 * ``air-r{r}``: the novel shots arrive online (one every ``--arrival`` s, classes interleaved);
   the first box of a class imprints its weight at once; minibatches mix base and novel images
   with novel images ``r`` times as often (weighted mixture).
+* ``air-r{r}-pool{N}`` (``--base-pool N``): the same, its base images the trainer's standing pool
+  (an N-shot set of each base class, ``trainer.base_shots``), cached before the clock starts as the
+  trainer caches it before any annotation. More base images put more of the robot's background
+  against a new class (docs/detector.md, "A standing base pool").
 * ``imprint``: all shots imprinted, no training.
 
 The clock (``--clock``: this thread's CPU time by default, or wall time) counts fine-tuning and
@@ -115,8 +119,12 @@ def operating_point(images, dets, slot_names, classes, thresh: float) -> dict:
             "false_alarm_rate": float(np.mean([f for _, f in rates])) if rates else float("nan")}
 
 
-def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, novel, checkpoints, args, seed):
-    """One run; returns {'curve': [(t, AP, AP50)], 'final': ap dict, 'base_after': ap dict}."""
+def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, novel, checkpoints, args, seed,
+               shots_pool=None):
+    """One run; returns {'curve': [(t, AP, AP50)], 'final': ap dict, 'base_after': ap dict}.
+
+    ``shots_pool`` (AirInteraction with ``--base-pool N``): the base images its mixture draws from
+    instead of ``shots_base``, their caching not charged (the trainer caches its pool at start)."""
     pred = copy.deepcopy(last_layer(model))
     clock = Clock(args.clock)
     curve = []
@@ -150,11 +158,16 @@ def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, nov
             ft.add(c)
         sampler = TFASampler(list(ft.pool), seed=seed)
     else:
-        r = float(method.split("-r")[1])
+        r = float(method.split("-r")[1].split("-pool")[0])
         sampler = WeightedMixtureSampler(ratio=r, seed=seed)
-        for i, b, kind in base_items:
+        pool = base_items
+        if shots_pool is not None:
+            # the trainer's standing base pool (trainer.base_shots), cached at its start before any
+            # annotation arrives: not charged to the run's clock
+            pool = [(i, b, "base") for i, b in shots_pool]
+        for i, b, kind in pool:
             c, dt = cache.get(i, b, kind)
-            clock.t += dt
+            clock.t += dt if shots_pool is None else 0.0
             ft.add(c)
             sampler.add(c.key, "base")
         pending = [(k * args.arrival, item) for k, item in enumerate(shots_novel)]
@@ -181,7 +194,8 @@ def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, nov
         ft.step(sampler.sample(args.batch))
     clock.pause()
     return {"curve": curve, "final": final, "base_after": evaluate(model, ec, eval_imgs, pred, args.base_list),
-            "iterations": ft.iteration, "it_per_s": ft.iteration / max(clock.t, 1e-9)}
+            "iterations": ft.iteration, "it_per_s": ft.iteration / max(clock.t, 1e-9),
+            "base_images": sum(c.kind == "base" for c in ft.pool.values())}
 
 
 def summarise(runs: dict, novel) -> dict:
@@ -332,6 +346,9 @@ def run(args) -> dict:
         return merge(args)
     if args.clock == "cpu" and args.threads != 1:
         raise SystemExit("--clock cpu measures this thread only: use --threads 1 (or --clock wall)")
+    if getattr(args, "base_pool", 0) < 0:
+        raise SystemExit(f"--base-pool must be >= 0 (0 = each run's own K-shot base set), got {args.base_pool}")
+    args.base_pool = int(getattr(args, "base_pool", 0))
     torch.set_num_threads(max(1, args.threads))
     base = [c.strip() for c in args.base.split(",") if c.strip()]
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
@@ -376,7 +393,8 @@ def run(args) -> dict:
     ec = build_eval_cache(model, eval_imgs)
     base_before = evaluate(model, ec, eval_imgs, last_layer(model), base)
     chosen = set(args.methods.split(","))
-    methods = (["tfa"] if "tfa" in chosen else []) + ([f"air-r{r:g}" for r in args.ratio] if "air" in chosen else []) \
+    pool = f"-pool{args.base_pool}" if args.base_pool else ""  # another method: its runs merge with the rest
+    methods = (["tfa"] if "tfa" in chosen else []) + ([f"air-r{r:g}{pool}" for r in args.ratio] if "air" in chosen else []) \
         + (["imprint"] if "imprint" in chosen else [])
     cache = ShotCache(model, train_imgs, args.clock)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
@@ -394,10 +412,13 @@ def run(args) -> dict:
             for j in range(max((len(v) for v in per_class.values()), default=0)):  # interleave classes
                 shots_novel += [v[j] for v in per_class.values() if j < len(v)]
             shots_base = [s for c in base for s in k_shot_images(train_imgs, c, k, seed + 1000)]
+            shots_pool = ([s for c in base for s in k_shot_images(train_imgs, c, args.base_pool, seed + 1000)]
+                          if args.base_pool else None)
             for m in methods:
                 if (seed, k, m) in done:
                     continue
-                r = run_method(m, model, ec, eval_imgs, shots_novel, shots_base, cache, novel, checkpoints, args, seed)
+                r = run_method(m, model, ec, eval_imgs, shots_novel, shots_base, cache, novel, checkpoints, args, seed,
+                               shots_pool if m.startswith("air-") else None)
                 records.append({"seed": seed, "shots": k, "method": m, **r})
                 bar.update(postfix=f"seed {seed} {k}-shot {m} AP50 {r['final']['AP50']:.1f}")
                 # partial results survive an interrupted run (--resume continues from them)

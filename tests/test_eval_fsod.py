@@ -74,6 +74,21 @@ def test_runs_resume_and_merge(tmp_path, capsys):
         run("--merge", a, tmp_path / "missing.json")
 
 
+def test_base_pool_is_the_trainers_standing_pool(tmp_path):
+    """--base-pool N: AirInteraction's mixture draws from an N-shot base set cached before its clock
+    (as the trainer's pool, trainer.base_shots); a method of its own, so its runs merge with the rest."""
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    plain = run(*SMALL, "--seeds", 1, "--json", a)
+    pooled = run(*SMALL, "--seeds", 1, "--base-pool", 3, "--methods", "air", "--json", b)
+    assert [r["method"] for r in pooled["runs"]] == ["air-r3-pool3"]
+    own, more = plain["runs"][0]["base_images"], pooled["runs"][0]["base_images"]
+    assert plain["runs"][0]["method"] == "air-r3" and more > own >= 1 and pooled["runs"][0]["iterations"] > 0
+    both = run("--merge", a, b, "--json", tmp_path / "ab.json")
+    assert {"1shot/air-r3", "1shot/air-r3-pool3", "1shot/imprint"} <= set(both["summary"])
+    with pytest.raises(SystemExit, match="--base-pool must be >= 0"):
+        run(*SMALL, "--seeds", 1, "--base-pool", -1)
+
+
 def test_operating_point_counts_images_hit_and_false_alarms():
     import numpy as np
     import torch
