@@ -139,3 +139,27 @@ def test_a_trained_box_regression_travels_with_its_class(scene):
     applied = apply_head(robot, head, model_id(robot), 0, last_layer(robot))
     assert torch.equal(applied.bbox_pred.weight[applied.active.repeat_interleave(4)],
                        core.predictor.bbox_pred.weight[core.predictor.active.repeat_interleave(4)])
+
+
+def test_the_base_pool_is_cached_one_image_at_a_time_and_a_missing_one_is_skipped(scene):
+    """queue_base_images: the trainer serves annotations while its (large) base pool is cached."""
+    from shared.detection.data import LabelledImage
+
+    box = np.array([[40, 30, 100, 80]], np.float32)
+    images = [LabelledImage(str(scene / "images" / "s1.jpg"), 160, 120, box, ["a"]),
+              LabelledImage(str(scene / "images" / "gone.jpg"), 160, 120, box, ["a"]),
+              LabelledImage(str(scene / "images" / "s1.jpg"), 160, 120, box, ["b"])]
+    core = TrainerCore(tiny(), None, scene)
+    assert core.queue_base_images(images, shots=2) == 3 and len(core.ft.pool) == 0
+    assert core.on_annotation("k", ann(1, "ray")) == ["ray"]  # served before any base image is cached
+    cached = []
+    while core.cache_base_image():
+        cached.append(len(core.ft.pool))
+    # one image a call (the pool already holds the annotation's); the unreadable one is left out
+    assert len(cached) == 3 and cached[-1] == 3 and all(b - a in (0, 1) for a, b in zip([1] + cached, cached))
+    assert sorted(k for k, c in core.ft.pool.items() if c.kind == "base") == ["base:0:a", "base:2:b"]
+    assert sorted(core.sampler.base) == ["base:0:a", "base:2:b"] and core.rejected == 0
+    assert core.train(5.0, max_iters=3) == 3
+    # add_base_images caches the whole set at once (eval and probes)
+    again = TrainerCore(tiny(), None, scene)
+    assert again.add_base_images(images, shots=2) == 3 and not again.base_pending and len(again.ft.pool) == 2

@@ -4,7 +4,8 @@ An annotation on ``{p}/base/annotation`` is applied once (by id): its image's fr
 are cached, a class never seen before is imprinted at once, and the head goes out after
 ``trainer.first_head_iters`` fine-tuning steps (about 0.4 s; the bare imprint fires on half the
 frames without the class); then the last layer is fine-tuned on the pool (weighted mixture:
-annotated images ``r`` times as often as the base K-shot images) and published every
+annotated images ``r`` times as often as each image of the base pool: an N-shot set of every base
+class, ``trainer.base_shots``, cached one image a pass once the trainer runs) and published every
 ``head_period_s`` while it changes. The head key is also a queryable, so a robot that
 (re)starts pulls the latest. The pool is durable: annotations are kept in
 ``{state_dir}/trainer/``, together with the head version, and replayed on restart (the UI also
@@ -63,6 +64,7 @@ class TrainerCore:
         self.batch, self.idle_after_iters, self.head_dtype = batch, idle_after_iters, head_dtype
         self.state_dir = Path(state_dir) if state_dir else None
         self.applied: set[str] = set()
+        self.base_pending: list[tuple] = []  # (key, image, box indices) still to cache: queue_base_images
         self.shots: dict[str, int] = {}
         self.version = 0
         self.iters_since_change = 0
@@ -83,17 +85,35 @@ class TrainerCore:
         return self.bad.total
 
     # -- pool ----------------------------------------------------------------------------------
-    def add_base_images(self, images, shots: int, seed: int = 0) -> int:
-        """The base classes' K-shot set (kept in every minibatch mixture against forgetting)."""
-        n = 0
+    def queue_base_images(self, images, shots: int, seed: int = 0) -> int:
+        """Queue the base classes' K-shot set (the background every minibatch mixes in, and what
+        keeps the base classes); :meth:`cache_base_image` caches them one at a time, so a trainer
+        with a large pool serves annotations at once. Returns how many images were queued."""
         for c in self.base_classes:
             for i, idx in k_shot_images(images, c, shots, seed):
-                im = images[i]
-                key = f"base:{i}:{c}"
-                self.ft.add(cache_image(self.model, read_bgr(im.path), im.boxes[idx], [im.labels[j] for j in idx],
-                                        key=key, kind="base"))
-                self.sampler.add(key, "base")
-                n += 1
+                self.base_pending.append((f"base:{i}:{c}", images[i], list(idx)))
+        return len(self.base_pending)
+
+    def cache_base_image(self) -> bool:
+        """Cache the next queued base image into the pool; False if none was left. An unreadable
+        image is logged and skipped (the pool is smaller, nothing else changes)."""
+        if not self.base_pending:
+            return False
+        key, im, idx = self.base_pending.pop(0)
+        try:
+            img = read_bgr(im.path)
+        except (ValueError, OSError) as e:
+            log.warning("base image %s not readable, left out of the pool: %s", im.path, e)
+            return True
+        self.ft.add(cache_image(self.model, img, im.boxes[idx], [im.labels[j] for j in idx], key=key, kind="base"))
+        self.sampler.add(key, "base")
+        return True
+
+    def add_base_images(self, images, shots: int, seed: int = 0) -> int:
+        """The base classes' K-shot set, cached now (:meth:`queue_base_images`); returns the images."""
+        n = self.queue_base_images(images, shots, seed)
+        while self.cache_base_image():
+            pass
         return n
 
     def restore(self) -> int:
@@ -207,8 +227,8 @@ def core_from_config(cfg) -> TrainerCore:
     dataset = t.base_dataset or (str(aquarium_dir()) if aquarium_dir().exists() else "")
     if dataset and t.base_shots > 0:
         images, _ = load_split(dataset, t.base_splits, keep=core.base_classes)
-        log.info("base pool: %d images (%d-shot per base class)", core.add_base_images(images, t.base_shots),
-                 t.base_shots)
+        log.info("base pool: %d images (%d-shot per base class), cached while the trainer runs",
+                 core.queue_base_images(images, t.base_shots), t.base_shots)
     return core
 
 
@@ -264,6 +284,10 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
             log.info("head v%d published (%s)", core.version, why)
 
         while not stop.is_set():
+            # the base pool is cached one image a pass (~0.5 s each), between annotations and steps,
+            # but not while a new class waits for its first head (that head is due in about 0.4 s)
+            if first_head_at is None and core.cache_base_image() and not core.base_pending:
+                log.info("base pool cached: %d images", sum(c.kind == "base" for c in core.ft.pool.values()))
             for key, payload in annotations.drain():
                 imprinted = core.on_annotation(key, payload)
                 if imprinted is not None:
@@ -272,11 +296,11 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
                     first_head_at = first_head_due()
                     if first_head_at is None:
                         publish("imprint")
-            if core.wants_training():
+            if core.wants_training():  # a new class trains while the pool is still being cached
                 left = None if first_head_at is None else max(1, first_head_at - core.ft.iteration)
                 for _ in range(core.train(0.1, left)):
                     meter.tick()
-            else:
+            elif not core.base_pending:
                 annotations.wait(0.1)
             now = time.monotonic()
             if first_head_at is not None and (core.ft.iteration >= first_head_at or not core.wants_training()):
