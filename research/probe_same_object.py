@@ -7,7 +7,8 @@ last layer and
 
 1. annotates one box of that class on the move's first frame through the real trainer
    (:class:`services.base.trainer.TrainerCore`: centred imprint, then ``--iterations`` steps of
-   the weighted mixture with the base K-shot pool, ``--ratio`` r);
+   the weighted mixture with the trainer's base pool, ``--base-shots`` (default
+   ``trainer.base_shots``), ``--ratio`` r);
 2. runs the robot's detector (:func:`shared.detection.model.detect`, threshold 0.5) on the move's other
    frames and on every 25th frame of the replay that shows no novel class.
 
@@ -78,6 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--novel", default="puffin,starfish,stingray")
     ap.add_argument("--iterations", type=int, default=2000, help="fine-tuning steps after the imprint (0 = imprint only)")
     ap.add_argument("--ratio", type=float, default=3.0, help="trainer.ratio")
+    ap.add_argument("--base-shots", type=int, default=None,
+                    help="the trainer's base pool, an N-shot set of each base class (default: trainer.base_shots)")
     ap.add_argument("--seed", type=int, default=0, help="replay seed")
     ap.add_argument("--thresholds", type=float, nargs="+", default=[0.5], help="score thresholds to report")
     ap.add_argument("--dataset", default="", help="YOLO data set (default ../shared/data/aquarium)")
@@ -89,8 +92,11 @@ def main(argv=None) -> int:
     ap.add_argument("--false-alarm-every", type=int, default=25,
                     help="false alarms on every Nth frame of the replay that shows no novel class")
     args = ap.parse_args(argv)
-    if args.iterations < 0 or args.max_photos < 0 or args.max_moves < 0 or args.false_alarm_every < 1:
-        ap.error("--iterations, --max-photos and --max-moves must be >= 0, --false-alarm-every >= 1")
+    if args.base_shots is None:
+        from shared.config import load_config
+        args.base_shots = load_config(env={}).trainer.base_shots
+    if args.iterations < 0 or args.base_shots < 0 or args.max_photos < 0 or args.max_moves < 0 or args.false_alarm_every < 1:
+        ap.error("--iterations, --base-shots, --max-photos and --max-moves must be >= 0, --false-alarm-every >= 1")
     torch.set_num_threads(1)
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
     dataset = args.dataset or str(aquarium_dir())
@@ -112,13 +118,19 @@ def main(argv=None) -> int:
     base_images, _ = load_split(dataset, ["train"], keep=base_layer.class_names)
     probed = list(moves.items())[: args.max_moves or None]
     rows = []
+    pool = None  # the base pool's caches: the frozen part is the same for every move, so cached once
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="probe-same-object-") as tmpdir:
         tmp = Path(tmpdir)
         for (segment, cls), frames in probed:
             model.roi_heads.box_predictor = copy.deepcopy(base_layer)  # every object starts from the base model
             core = TrainerCore(model, None, tmp, ratio=args.ratio)
-            core.add_base_images(base_images, 3)
+            if pool is None:
+                core.add_base_images(base_images, args.base_shots)
+                pool = list(core.ft.pool.values())
+            for c in pool:
+                core.ft.add(c)
+                core.sampler.add(c.key, "base")
             first = frames[0]
             cv2.imwrite(str(tmp / "scene.jpg"), first.image, [cv2.IMWRITE_JPEG_QUALITY, 85])
             box = truth_of(first.boxes, first.labels, cls)[0]
@@ -137,7 +149,8 @@ def main(argv=None) -> int:
                   f"other moves of the class hit {int((others >= t).sum())} of {len(others)}, "
                   f"false alarms {pct(share(alarms, t))} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     print(f"{len(rows)} camera moves over photos of {', '.join(novel)}; false alarms on {len(without)} frames "
-          f"without them; {args.iterations} iterations, r = {args.ratio:g}")
+          f"without them; {args.iterations} iterations, r = {args.ratio:g}, base pool {len(pool or [])} images "
+          f"({args.base_shots}-shot)")
     print("| threshold | class | moves | later frames hit | moves with a hit | other moves of the class hit | false alarms |")
     print("|---:|---|---:|---:|---:|---:|---:|")
     for t in args.thresholds:
