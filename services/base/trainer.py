@@ -284,7 +284,7 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
             log.info("head v%d published (%s)", core.version, why)
 
         while not stop.is_set():
-            # the base pool is cached one image a pass (~0.5 s each), between annotations and steps,
+            # the base pool is cached one image a pass (one cache_image), between annotations and steps,
             # but not while a new class waits for its first head (that head is due in about 0.4 s)
             if first_head_at is None and core.cache_base_image() and not core.base_pending:
                 log.info("base pool cached: %d images", sum(c.kind == "base" for c in core.ft.pool.values()))
