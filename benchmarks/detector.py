@@ -112,10 +112,9 @@ def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int |
     robot; and the head's bytes. ``first_head_iters``: the trainer's warm-up (default: the config's)."""
     from shared.wire.bus import Mailbox, open_session, put, subscribe
     from shared.config import load_config
-    from shared.detection.data import load_split
     from shared.detection.model import load_checkpoint, read_bgr
     from shared.wire.protocol import Annotation, Detections, Frame, Keys, decode
-    from services.base.trainer import TrainerCore, run as run_trainer
+    from services.base.trainer import TrainerCore, queue_base_pool, run as run_trainer
     from services.robot.detector import OnboardDetector, run as run_detector
     import cv2
     import socket
@@ -138,8 +137,9 @@ def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int |
     trainer = TrainerCore(load_checkpoint(CHECKPOINT), Path(tmp) / "trainer", aquarium_dir(), idle_after_iters=500)
     # the trainer's standing base pool (trainer.base_shots), cached before the annotation as a
     # running trainer has it cached by then
-    base_images, _ = load_split(str(aquarium_dir()), cfg.trainer.base_splits, keep=trainer.base_classes)
-    trainer.add_base_images(base_images, cfg.trainer.base_shots)
+    queue_base_pool(trainer, cfg.trainer)
+    while trainer.cache_base_image():
+        pass
     robot = OnboardDetector(load_checkpoint(CHECKPOINT), "benchbot", 0.3)
     stops = [threading.Event(), threading.Event()]
     threads = [threading.Thread(target=run_trainer, args=(cfg, stops[0], trainer), daemon=True),

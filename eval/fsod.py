@@ -160,14 +160,12 @@ def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, nov
     else:
         r = float(method.split("-r")[1].split("-pool")[0])
         sampler = WeightedMixtureSampler(ratio=r, seed=seed)
-        pool = base_items
-        if shots_pool is not None:
-            # the trainer's standing base pool (trainer.base_shots), cached at its start before any
-            # annotation arrives: not charged to the run's clock
-            pool = [(i, b, "base") for i, b in shots_pool]
-        for i, b, kind in pool:
+        # the trainer's standing base pool (trainer.base_shots) is cached at its start, before any
+        # annotation arrives: not charged to the run's clock
+        charged = shots_pool is None
+        for i, b, kind in base_items if charged else [(i, b, "base") for i, b in shots_pool]:
             c, dt = cache.get(i, b, kind)
-            clock.t += dt if shots_pool is None else 0.0
+            clock.t += dt if charged else 0.0
             ft.add(c)
             sampler.add(c.key, "base")
         pending = [(k * args.arrival, item) for k, item in enumerate(shots_novel)]
@@ -346,9 +344,8 @@ def run(args) -> dict:
         return merge(args)
     if args.clock == "cpu" and args.threads != 1:
         raise SystemExit("--clock cpu measures this thread only: use --threads 1 (or --clock wall)")
-    if getattr(args, "base_pool", 0) < 0:
+    if args.base_pool < 0:
         raise SystemExit(f"--base-pool must be >= 0 (0 = each run's own K-shot base set), got {args.base_pool}")
-    args.base_pool = int(getattr(args, "base_pool", 0))
     torch.set_num_threads(max(1, args.threads))
     base = [c.strip() for c in args.base.split(",") if c.strip()]
     novel = [c.strip() for c in args.novel.split(",") if c.strip()]
@@ -404,6 +401,9 @@ def run(args) -> dict:
     est = sum(args.budget for _, _, m in todo if m != "imprint")
     print(f"eval fsod: {len(todo)} runs, >= {est / 60:.0f} min of fine-tuning budget", file=sys.stderr)
     for seed in seeds:
+        # the trainer's pool does not depend on K: one per seed, drawn as the K-shot base sets are
+        shots_pool = ([s for c in base for s in k_shot_images(train_imgs, c, args.base_pool, seed + 1000)]
+                      if args.base_pool else None)
         for k in args.shots:
             if all((seed, k, m) in done for m in methods):
                 continue
@@ -412,8 +412,6 @@ def run(args) -> dict:
             for j in range(max((len(v) for v in per_class.values()), default=0)):  # interleave classes
                 shots_novel += [v[j] for v in per_class.values() if j < len(v)]
             shots_base = [s for c in base for s in k_shot_images(train_imgs, c, k, seed + 1000)]
-            shots_pool = ([s for c in base for s in k_shot_images(train_imgs, c, args.base_pool, seed + 1000)]
-                          if args.base_pool else None)
             for m in methods:
                 if (seed, k, m) in done:
                     continue

@@ -128,9 +128,8 @@ def main(argv=None) -> int:
             if pool is None:
                 core.add_base_images(base_images, args.base_shots)
                 pool = list(core.ft.pool.values())
-            for c in pool:
-                core.ft.add(c)
-                core.sampler.add(c.key, "base")
+            else:
+                core.add_base_caches(pool)
             first = frames[0]
             cv2.imwrite(str(tmp / "scene.jpg"), first.image, [cv2.IMWRITE_JPEG_QUALITY, 85])
             box = truth_of(first.boxes, first.labels, cls)[0]

@@ -105,9 +105,15 @@ class TrainerCore:
         except (ValueError, OSError) as e:
             log.warning("base image %s not readable, left out of the pool: %s", im.path, e)
             return True
-        self.ft.add(cache_image(self.model, img, im.boxes[idx], [im.labels[j] for j in idx], key=key, kind="base"))
-        self.sampler.add(key, "base")
+        self.add_base_caches([cache_image(self.model, img, im.boxes[idx], [im.labels[j] for j in idx], key=key,
+                                          kind="base")])
         return True
+
+    def add_base_caches(self, caches) -> None:
+        """Put base images already cached (:func:`cache_image` on this model) into the pool."""
+        for c in caches:
+            self.ft.add(c)
+            self.sampler.add(c.key, "base")
 
     def add_base_images(self, images, shots: int, seed: int = 0) -> int:
         """The base classes' K-shot set, cached now (:meth:`queue_base_images`); returns the images."""
@@ -216,6 +222,16 @@ class TrainerCore:
                              bad_messages=self.bad.total)
 
 
+def queue_base_pool(core: TrainerCore, t) -> int:
+    """Queue the base pool that the config's trainer section names (``base_dataset``, default the
+    aquarium set if present; ``base_splits``; ``base_shots``); returns the images queued (0: none)."""
+    dataset = t.base_dataset or (str(aquarium_dir()) if aquarium_dir().exists() else "")
+    if not dataset or t.base_shots <= 0:
+        return 0
+    images, _ = load_split(dataset, t.base_splits, keep=core.base_classes)
+    return core.queue_base_images(images, t.base_shots)
+
+
 def core_from_config(cfg) -> TrainerCore:
     t = cfg.trainer
     model = load_checkpoint(base_checkpoint(t.checkpoint), cfg.backbone.weights)
@@ -224,11 +240,9 @@ def core_from_config(cfg) -> TrainerCore:
     core = TrainerCore(model, state, Path(image_root), t.ratio, t.lr, t.batch, t.idle_after_iters,
                        t.head_dtype, imprint=t.imprint, fixed=t.fixed,
                        regression=t.regression)
-    dataset = t.base_dataset or (str(aquarium_dir()) if aquarium_dir().exists() else "")
-    if dataset and t.base_shots > 0:
-        images, _ = load_split(dataset, t.base_splits, keep=core.base_classes)
-        log.info("base pool: %d images (%d-shot per base class), cached while the trainer runs",
-                 core.queue_base_images(images, t.base_shots), t.base_shots)
+    queued = queue_base_pool(core, t)
+    if queued:
+        log.info("base pool: %d images (%d-shot per base class), cached while the trainer runs", queued, t.base_shots)
     return core
 
 
