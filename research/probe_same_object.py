@@ -17,7 +17,11 @@ class (other objects: "later starfish scenes" in the demo), and counts such a mo
 one of its frames is. A frame counts as hit when a box of the class scoring at least the
 threshold lies on an instance of it (IoU >= 0.5); a frame without novel classes is a false
 alarm when any box of the class reaches the threshold. ``--iterations 0`` measures the imprint alone; ``--thresholds``
-gives one table row per score threshold (the robot's is 0.5, ``detector.score_thresh``).
+gives one table row per score threshold (the robot's is 0.5, ``detector.score_thresh``), and
+``--false-alarm-rates`` one per rate at which each head's own threshold is calibrated on the trainer's
+calibration photos (``--calibration-images`` base photos outside the pool, as ``trainer.calibration_images``:
+shared.detection.calibrate); the replay's frames of those photos are left out of the false alarms.
+``--scores FILE`` writes every move's scores (JSON) for other thresholds.
 
     .venv/bin/python -m research.probe_same_object --iterations 2000
 
@@ -41,6 +45,7 @@ from services.base.trainer import TrainerCore
 from shared.data.datasets import load_dataset
 from shared.data.replay import MissionReplay
 from shared.detection.boxes import on_instance, truth_of
+from shared.detection.calibrate import photo_scores, threshold_at
 from shared.detection.data import load_split
 from shared.detection.model import detect, last_layer, load_checkpoint, set_test_proposals
 from shared.paths import aquarium_dir, base_checkpoint
@@ -83,6 +88,12 @@ def main(argv=None) -> int:
                     help="the trainer's base pool, an N-shot set of each base class (default: trainer.base_shots)")
     ap.add_argument("--seed", type=int, default=0, help="replay seed")
     ap.add_argument("--thresholds", type=float, nargs="+", default=[0.5], help="score thresholds to report")
+    ap.add_argument("--false-alarm-rates", type=float, nargs="*", default=[],
+                    help="rows with each head's threshold calibrated at these rates (trainer.calibration_false_alarms)")
+    ap.add_argument("--calibration-images", type=int, default=None,
+                    help="calibration photos (default: trainer.calibration_images)")
+    ap.add_argument("--floor", type=float, default=None, help="lowest calibrated threshold (default: trainer.calibration_floor)")
+    ap.add_argument("--scores", default="", help="write every move's scores to this JSON file")
     ap.add_argument("--dataset", default="", help="YOLO data set (default ../shared/data/aquarium)")
     ap.add_argument("--checkpoint", default=str(base_checkpoint()), help="base detector checkpoint")
     ap.add_argument("--proposals", type=int, default=0,
@@ -92,9 +103,13 @@ def main(argv=None) -> int:
     ap.add_argument("--false-alarm-every", type=int, default=25,
                     help="false alarms on every Nth frame of the replay that shows no novel class")
     args = ap.parse_args(argv)
-    if args.base_shots is None:
-        from shared.config import load_config
-        args.base_shots = load_config(env={}).trainer.base_shots
+    from shared.config import load_config
+    tcfg = load_config(env={}).trainer
+    args.base_shots = tcfg.base_shots if args.base_shots is None else args.base_shots
+    args.calibration_images = tcfg.calibration_images if args.calibration_images is None else args.calibration_images
+    args.floor = tcfg.calibration_floor if args.floor is None else args.floor
+    if args.false_alarm_rates and args.calibration_images <= 0:
+        ap.error("--false-alarm-rates needs calibration photos (--calibration-images > 0)")
     if args.iterations < 0 or args.base_shots < 0 or args.max_photos < 0 or args.max_moves < 0 or args.false_alarm_every < 1:
         ap.error("--iterations, --base-shots, --max-photos and --max-moves must be >= 0, --false-alarm-every >= 1")
     torch.set_num_threads(1)
@@ -113,12 +128,19 @@ def main(argv=None) -> int:
                 if c in frame_labels(replay, i):
                     moves.setdefault((si, c), []).append(i)
     moves = {k: [replay.frame(i) for i in v] for k, v in sorted(moves.items()) if len(v) >= 3}
-    without = [replay.frame(i) for i in range(0, len(replay), args.false_alarm_every)
-               if not set(novel) & frame_labels(replay, i)]
     base_images, _ = load_split(dataset, ["train"], keep=base_layer.class_names)
+    # the calibration photos (drawn as the trainer draws them) never count as false-alarm frames
+    scout = TrainerCore(model, None, Path("."))
+    scout.queue_base_images(base_images, args.base_shots)
+    scout.queue_calibration_images(base_images, args.calibration_images)
+    calibration_paths = {str(Path(im.path).resolve()) for im in scout.calibration_pending}
+    without = [replay.frame(i) for i in range(0, len(replay), args.false_alarm_every)
+               if not set(novel) & frame_labels(replay, i)
+               and str(Path(replay.source_of(i).path).resolve()) not in calibration_paths]
     probed = list(moves.items())[: args.max_moves or None]
     rows = []
-    pool = None  # the base pool's caches: the frozen part is the same for every move, so cached once
+    pool = calibration = None  # the base pool's caches and the calibration's rows: the frozen part is the
+    # same for every move, so cached once
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="probe-same-object-") as tmpdir:
         tmp = Path(tmpdir)
@@ -127,7 +149,10 @@ def main(argv=None) -> int:
             core = TrainerCore(model, None, tmp, ratio=args.ratio)
             if pool is None:
                 core.add_base_images(base_images, args.base_shots)
-                pool = list(core.ft.pool.values())
+                core.queue_calibration_images(base_images, args.calibration_images)
+                while core.cache_base_image():
+                    pass
+                pool, calibration = list(core.ft.pool.values()), core.calibration.photos
             else:
                 core.add_base_caches(pool)
             first = frames[0]
@@ -142,25 +167,37 @@ def main(argv=None) -> int:
             alarms = np.array([best_anywhere(model, f, cls) for f in without])
             others = np.array([max(best_on_instance(model, f, cls) for f in fs)
                                for (seg, c), fs in moves.items() if c == cls and seg != segment])
-            rows.append((cls, later, alarms, others))
+            calib = photo_scores(last_layer(model), calibration, [last_layer(model).slot_of(cls)])[:, 0].numpy()
+            rows.append((cls, later, alarms, others, calib, segment))
             t = args.thresholds[0]
             print(f"probe: move {segment} ({cls}): {int((later >= t).sum())} of {len(later)} later frames hit at {t:g}, "
                   f"other moves of the class hit {int((others >= t).sum())} of {len(others)}, "
                   f"false alarms {pct(share(alarms, t))} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     print(f"{len(rows)} camera moves over photos of {', '.join(novel)}; false alarms on {len(without)} frames "
           f"without them; {args.iterations} iterations, r = {args.ratio:g}, base pool {len(pool or [])} images "
-          f"({args.base_shots}-shot)")
+          f"({args.base_shots}-shot), {len(calibration or [])} calibration photos")
     print("| threshold | class | moves | later frames hit | moves with a hit | other moves of the class hit | false alarms |")
     print("|---:|---|---:|---:|---:|---:|---:|")
-    for t in args.thresholds:
+    # a row per fixed threshold, then per calibration rate (each head at its own threshold: the mean shown)
+    settings = [(f"{t:g}", lambda r, t=t: t) for t in args.thresholds]
+    settings += [(f"calibrated at {q:.1%}", lambda r, q=q: threshold_at(r[4], q, args.floor)) for q in args.false_alarm_rates]
+    for name, thr in settings:
         for c in novel + ["all"]:
-            sel = [r for r in rows if c in ("all", r[0])]
+            sel = [(r, thr(r)) for r in rows if c in ("all", r[0])]
             if sel:
-                later = np.array([share(r[1], t) for r in sel])
-                others = [share(r[3], t) for r in sel if len(r[3])]
-                alarms = [share(r[2], t) for r in sel if len(r[2])]
-                print(f"| {t:g} | {c} | {len(sel)} | {later.mean():.0%} | {np.mean(later > 0):.0%} | "
+                later = np.array([share(r[1], t) for r, t in sel])
+                others = [share(r[3], t) for r, t in sel if len(r[3])]
+                alarms = [share(r[2], t) for r, t in sel if len(r[2])]
+                mean_t = "" if name[0].isdigit() else f" (mean {np.mean([t for _, t in sel]):.2f})"
+                print(f"| {name}{mean_t} | {c} | {len(sel)} | {later.mean():.0%} | {np.mean(later > 0):.0%} | "
                       f"{pct(np.mean(others)) if others else '-'} | {pct(np.mean(alarms)) if alarms else '-'} |")
+    if args.scores:
+        import json
+        Path(args.scores).write_text(json.dumps({
+            "settings": {k: v for k, v in vars(args).items() if k != "scores"},
+            "false_alarm_frames": len(without),
+            "moves": [{"segment": int(r[5]), "class": r[0], "later": r[1].tolist(), "false_alarms": r[2].tolist(),
+                       "others": r[3].tolist(), "calibration": r[4].tolist()} for r in rows]}, indent=1))
     return 0
 
 

@@ -154,6 +154,9 @@ class TrainerSection:
     base_dataset: str
     base_splits: list[str]
     base_shots: int
+    calibration_images: int
+    calibration_false_alarms: float
+    calibration_floor: float
     image_root: str
     ratio: float
     lr: float

@@ -163,3 +163,41 @@ def test_the_base_pool_is_cached_one_image_at_a_time_and_a_missing_one_is_skippe
     # add_base_images caches the whole set at once (eval and probes)
     again = TrainerCore(tiny(), None, scene)
     assert again.add_base_images(images, shots=2) == 3 and not again.base_pending and len(again.ft.pool) == 2
+
+
+def test_heads_carry_thresholds_calibrated_on_base_photos_outside_the_pool(scene):
+    """queue_calibration_images: photos with base boxes, none of the pool's, cached after the pool; the
+    heads carry the taught classes' thresholds once min_images photos are in (shared.detection.calibrate)."""
+    from shared.detection.data import LabelledImage
+
+    rng = np.random.default_rng(1)
+    paths = []
+    for i in range(4):
+        img = (rng.random((120, 160, 3)) * 80).astype(np.uint8)
+        cv2.imwrite(str(scene / "images" / f"c{i}.jpg"), img)
+        paths.append(str(scene / "images" / f"c{i}.jpg"))
+    box = np.array([[40, 30, 100, 80]], np.float32)
+    pool_image = LabelledImage(str(scene / "images" / "s1.jpg"), 160, 120, box, ["a"])
+    images = [pool_image, *(LabelledImage(p, 160, 120, box, ["b"]) for p in paths[:3]),
+              LabelledImage(paths[3], 160, 120, box[:0], []),        # no base box: not a calibration photo
+              LabelledImage(str(scene / "images" / "gone.jpg"), 160, 120, box, ["a"])]
+    core = TrainerCore(tiny(), None, scene, calibration_false_alarms=0.0, calibration_min_images=3)
+    assert core.queue_base_images(images[:1], shots=1) == 1
+    assert core.queue_calibration_images(images, 10) == 4  # the pool's image and the box-less photo left out
+    assert str(scene / "images" / "s1.jpg") not in {im.path for im in core.calibration_pending}
+    assert core.on_annotation("k", ann(1, "ray")) == ["ray"]
+    assert "thresholds" not in decode(HeadUpdate, core.next_head()).tensors  # nothing calibrated yet
+    assert core.cache_base_image() and len(core.ft.pool) == 2 and not core.calibration.photos  # the pool first
+    while core.cache_base_image():
+        pass
+    assert len(core.calibration.photos) == 3 and not core.caching and core.rejected == 0  # gone.jpg skipped
+    core.train(5.0, max_iters=3)
+    head = decode(HeadUpdate, core.next_head())
+    thr = core.predictor.score_thresholds
+    assert set(thr) == {"ray"} and 0.1 <= thr["ray"] <= 1.0
+    robot = tiny()
+    assert apply_head(robot, head, model_id(robot), 0, last_layer(tiny())).score_thresholds == pytest.approx(thr)
+    st = decode(TrainerStatus, core.status().encode())
+    assert st.calibration_images == 3 and st.thresholds == pytest.approx(thr)
+    with pytest.raises(Exception, match="calibration"):
+        TrainerCore(tiny(), None, scene, calibration_false_alarms=1.5)

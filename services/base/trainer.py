@@ -6,7 +6,9 @@ are cached, a class never seen before is imprinted at once, and the head goes ou
 frames without the class); then the last layer is fine-tuned on the pool (weighted mixture:
 annotated images ``r`` times as often as each image of the base pool: an N-shot set of every base
 class, ``trainer.base_shots``, cached one image a pass once the trainer runs) and published every
-``head_period_s`` while it changes. The head key is also a queryable, so a robot that
+``head_period_s`` while it changes. Each head carries a score threshold per taught class, calibrated on
+``trainer.calibration_images`` base photos outside the pool (cached after it, one a pass): where at most
+``calibration_false_alarms`` of them get a box of the class (shared.detection.calibrate). The head key is also a queryable, so a robot that
 (re)starts pulls the latest. The pool is durable: annotations are kept in
 ``{state_dir}/trainer/``, together with the head version, and replayed on restart (the UI also
 re-sends stored annotations when our liveliness token appears; ids make that harmless).
@@ -24,6 +26,7 @@ import zenoh
 from shared.wire.bus import Mailbox, RateMeter, declare_publisher, open_session, subscribe
 from shared.config import ConfigError
 from shared.detection.data import load_split
+from shared.detection.calibrate import Calibration, detector_rows
 from shared.detection.model import last_layer, load_checkpoint, model_id, read_bgr
 from shared.detection.fewshot import FineTuner, WeightedMixtureSampler, cache_image, imprint, k_shot_images
 from shared.detection.headsync import head_message
@@ -39,7 +42,9 @@ class TrainerCore:
 
     def __init__(self, model, state_dir: Path | None, image_root: Path, ratio: float = 3.0, lr: float = 0.01,
                  batch: int = 4, idle_after_iters: int = 10000, head_dtype: str = "float16", seed: int = 0,
-                 imprint: str = "centred", fixed: str = "base", regression: str = "base-mean"):
+                 imprint: str = "centred", fixed: str = "base", regression: str = "base-mean",
+                 calibration_false_alarms: float = 0.02, calibration_floor: float = 0.1,
+                 calibration_min_images: int = 10):
         if imprint not in ("centred", "plain"):
             raise ConfigError(f"trainer.imprint must be \"centred\" or \"plain\", got {imprint!r}")
         if fixed not in ("base", "none"):
@@ -65,6 +70,12 @@ class TrainerCore:
         self.state_dir = Path(state_dir) if state_dir else None
         self.applied: set[str] = set()
         self.base_pending: list[tuple] = []  # (key, image, box indices) still to cache: queue_base_images
+        self.pool_paths: set[str] = set()     # the pool's base images (never calibration photos)
+        try:
+            self.calibration = Calibration(calibration_false_alarms, calibration_floor, calibration_min_images)
+        except ValueError as e:
+            raise ConfigError(f"trainer.calibration_*: {e}") from None
+        self.calibration_pending: list = []   # base photos still to score for it: queue_calibration_images
         self.shots: dict[str, int] = {}
         self.version = 0
         self.iters_since_change = 0
@@ -92,13 +103,39 @@ class TrainerCore:
         for c in self.base_classes:
             for i, idx in k_shot_images(images, c, shots, seed):
                 self.base_pending.append((f"base:{i}:{c}", images[i], list(idx)))
+                self.pool_paths.add(str(images[i].path))
         return len(self.base_pending)
 
+    def queue_calibration_images(self, images, n: int, seed: int = 0) -> int:
+        """Queue ``n`` base photos for the thresholds' calibration (:mod:`shared.detection.calibrate`),
+        cached after the pool: photos with at least one base-class box (what their labels explain;
+        one of a new class left unlabelled would only raise its threshold) and not in the pool (queue
+        the pool first), drawn at random with ``seed``. Returns how many were queued."""
+        import random
+
+        cand = [im for im in images if len(im.labels) and str(im.path) not in self.pool_paths]
+        random.Random(f"calibration-{seed}").shuffle(cand)
+        self.calibration_pending.extend(cand[:max(0, int(n))])
+        return min(len(cand), max(0, int(n)))
+
+    @property
+    def caching(self) -> bool:
+        """Base images still queued for the pool or the calibration."""
+        return bool(self.base_pending or self.calibration_pending)
+
     def cache_base_image(self) -> bool:
-        """Cache the next queued base image into the pool; False if none was left. An unreadable
-        image is logged and skipped (the pool is smaller, nothing else changes)."""
+        """Cache the next queued base image into the pool, or once the pool is done into the
+        calibration; False if none was left. An unreadable image is logged and skipped (the pool or
+        the calibration is smaller, nothing else changes)."""
         if not self.base_pending:
-            return False
+            if not self.calibration_pending:
+                return False
+            im = self.calibration_pending.pop(0)
+            try:
+                self.calibration.add(detector_rows(self.model, read_bgr(im.path)))
+            except (ValueError, OSError) as e:
+                log.warning("base image %s not readable, left out of the calibration: %s", im.path, e)
+            return True
         key, im, idx = self.base_pending.pop(0)
         try:
             img = read_bgr(im.path)
@@ -198,8 +235,19 @@ class TrainerCore:
         return n
 
     # -- heads -------------------------------------------------------------------------------------
+    def taught(self) -> list[str]:
+        return [c for c in self.predictor.class_names if c not in self.base_classes]
+
+    def calibrate(self) -> dict[str, float]:
+        """Set and return the taught classes' calibrated thresholds ({} while the calibration has
+        fewer than its ``min_images`` photos: the robots then box them at their own threshold)."""
+        self.predictor.score_thresholds = self.calibration.thresholds(self.predictor, self.taught())
+        return dict(self.predictor.score_thresholds)
+
     def next_head(self) -> bytes:
-        """The current last layer as the next head version (encoded HeadUpdate); persists the version."""
+        """The current last layer as the next head version (encoded HeadUpdate), with the taught
+        classes' thresholds calibrated for it (:meth:`calibrate`); persists the version."""
+        self.calibrate()
         self.version += 1
         msg = head_message(self.predictor, self.version, self.model_id, self.head_dtype, self.ft.iteration,
                            reference=self.reference)
@@ -219,17 +267,22 @@ class TrainerCore:
                              loss=float(loss) if loss == loss else 0.0, head_version=self.version,
                              model_id=self.model_id, classes={k: float(v) for k, v in self.shots.items()},
                              pool_images=len(self.ft.pool), it_per_s=float(it_per_s), annotations=self.annotations,
+                             thresholds=dict(self.predictor.score_thresholds),
+                             calibration_images=len(self.calibration.photos),
                              bad_messages=self.bad.total)
 
 
 def queue_base_pool(core: TrainerCore, t) -> int:
     """Queue the base pool that the config's trainer section names (``base_dataset``, default the
-    aquarium set if present; ``base_splits``; ``base_shots``); returns the images queued (0: none)."""
+    aquarium set if present; ``base_splits``; ``base_shots``), then the calibration photos
+    (``calibration_images``, from the same images); returns the pool's images queued (0: none)."""
     dataset = t.base_dataset or (str(aquarium_dir()) if aquarium_dir().exists() else "")
-    if not dataset or t.base_shots <= 0:
+    if not dataset or (t.base_shots <= 0 and t.calibration_images <= 0):
         return 0
     images, _ = load_split(dataset, t.base_splits, keep=core.base_classes)
-    return core.queue_base_images(images, t.base_shots)
+    queued = core.queue_base_images(images, t.base_shots) if t.base_shots > 0 else 0
+    core.queue_calibration_images(images, t.calibration_images)
+    return queued
 
 
 def core_from_config(cfg) -> TrainerCore:
@@ -239,10 +292,12 @@ def core_from_config(cfg) -> TrainerCore:
     state = Path(cfg.runtime.state_dir) / "trainer"
     core = TrainerCore(model, state, Path(image_root), t.ratio, t.lr, t.batch, t.idle_after_iters,
                        t.head_dtype, imprint=t.imprint, fixed=t.fixed,
-                       regression=t.regression)
+                       regression=t.regression, calibration_false_alarms=t.calibration_false_alarms,
+                       calibration_floor=t.calibration_floor)
     queued = queue_base_pool(core, t)
-    if queued:
-        log.info("base pool: %d images (%d-shot per base class), cached while the trainer runs", queued, t.base_shots)
+    if queued or core.calibration_pending:
+        log.info("base pool: %d images (%d-shot per base class), then %d calibration photos, cached while the "
+                 "trainer runs", queued, t.base_shots, len(core.calibration_pending))
     return core
 
 
@@ -295,13 +350,19 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
             latest["head"] = core.next_head()
             head_pub.put(latest["head"])
             last_pub = time.monotonic()
-            log.info("head v%d published (%s)", core.version, why)
+            own = core.predictor.score_thresholds
+            log.info("head v%d published (%s)%s", core.version, why,
+                     f"; thresholds {', '.join(f'{c} {v:.2f}' for c, v in own.items())}" if own else "")
 
         while not stop.is_set():
             # the base pool is cached one image a pass (one cache_image), between annotations and steps,
             # but not while a new class waits for its first head (that head is due in about 0.4 s)
-            if first_head_at is None and core.cache_base_image() and not core.base_pending:
-                log.info("base pool cached: %d images", sum(c.kind == "base" for c in core.ft.pool.values()))
+            pooling = bool(core.base_pending)
+            if first_head_at is None and core.cache_base_image():
+                if pooling and not core.base_pending:
+                    log.info("base pool cached: %d images", sum(c.kind == "base" for c in core.ft.pool.values()))
+                elif not core.caching:
+                    log.info("calibration cached: %d photos", len(core.calibration.photos))
             for key, payload in annotations.drain():
                 imprinted = core.on_annotation(key, payload)
                 if imprinted is not None:
@@ -314,7 +375,7 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
                 left = None if first_head_at is None else max(1, first_head_at - core.ft.iteration)
                 for _ in range(core.train(0.1, left)):
                     meter.tick()
-            elif not core.base_pending:
+            elif not core.caching:
                 annotations.wait(0.1)
             now = time.monotonic()
             if first_head_at is not None and (core.ft.iteration >= first_head_at or not core.wants_training()):

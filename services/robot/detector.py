@@ -57,6 +57,12 @@ class OnboardDetector:
         """Classes the operator taught (in the head, not in the base model)."""
         return [c for c in last_layer(self.model).class_names if c not in self.base_classes]
 
+    @property
+    def thresholds(self) -> dict[str, float]:
+        """The taught classes' calibrated score thresholds that the head carried (used in place of
+        ``score_thresh`` for them: shared.detection.calibrate)."""
+        return dict(getattr(last_layer(self.model), "score_thresholds", {}))
+
     def on_head(self, key: str, payload: bytes) -> bool:
         self.head_bytes += len(payload)
         try:
@@ -77,7 +83,8 @@ class OnboardDetector:
         self.crops = sync_crop_need(self.model)
         self.head_applied_at = time.time()
         self.heads_applied += 1
-        log.info("head v%d applied: classes %s", msg.version, last_layer(self.model).class_names)
+        log.info("head v%d applied: classes %s%s", msg.version, last_layer(self.model).class_names,
+                 f"; thresholds {', '.join(f'{c} {t:.2f}' for c, t in self.thresholds.items())}" if self.thresholds else "")
         return True
 
     def on_frame(self, key: str, payload: bytes) -> Detections | None:
@@ -95,7 +102,7 @@ class OnboardDetector:
             if x2 > x1 and y2 > y1:
                 boxes.append({"box": [x1, y1, x2, y2], "label": d.label, "score": d.score})
         return Detections(self.robot, frame.seq, time.time(), boxes, self.head_version, self.model_id, w, h,
-                          max(0.0, time.time() - frame.stamp), self.informed)
+                          max(0.0, time.time() - frame.stamp), self.informed, self.thresholds)
 
     def counters(self) -> dict:
         return {"frames_detected": self.frames, "head_version": self.head_version,

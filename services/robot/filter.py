@@ -67,14 +67,20 @@ class RobotFilter:
             for old in sorted(self.recent_detections)[:-4 * self.fuse_max_lag - 1]:
                 del self.recent_detections[old]
 
-    def informed_detection(self, frame_seq: int) -> tuple[float, list, int]:
-        """Best confidence of a human-informed class on this frame (or one at most max-lag older)."""
+    def informed_detection(self, frame_seq: int) -> tuple[float, list, int, dict]:
+        """Best confidence of a human-informed class on this frame (or one at most max-lag older), its
+        boxes, their head version and the head's calibrated thresholds."""
         near = [d for s, d in self.recent_detections.items() if 0 <= frame_seq - s <= self.fuse_max_lag]
         if not self.fuse or not near:
-            return 0.0, [], 0
+            return 0.0, [], 0, {}
         det = max(near, key=lambda d: d.seq)
         boxes = [b for b in det.boxes if b["label"] in det.informed]
-        return max((b["score"] for b in boxes), default=0.0), boxes, det.head_version
+        return max((b["score"] for b in boxes), default=0.0), boxes, det.head_version, dict(det.thresholds)
+
+    def fused_by_detector(self, boxes: list, thresholds: dict) -> bool:
+        """An informed box makes the frame interesting at ``fuse_thresh``, or at its class's calibrated
+        threshold where that is lower (the detector boxed it there: shared.detection.calibrate)."""
+        return any(b["score"] >= min(self.fuse_thresh, thresholds.get(b["label"], self.fuse_thresh)) for b in boxes)
 
     def _load_memory(self, path: Path) -> None:
         try:
@@ -100,8 +106,8 @@ class RobotFilter:
         self.frames_scored += 1
         self.last_score = scored.score
         by_memory = self.select(scored.score)
-        confidence, boxes, head_version = self.informed_detection(frame.seq)
-        by_detector = confidence >= self.fuse_thresh
+        confidence, boxes, head_version, thresholds = self.informed_detection(frame.seq)
+        by_detector = self.fused_by_detector(boxes, thresholds)
         self._score = FrameScore(self.robot, frame.seq, time.time(), float(scored.score),
                                  float(max(scored.score, confidence)), self.frames_scored)
         if not (by_memory or by_detector):

@@ -15,6 +15,10 @@ a new class's regression kept at the base mean) that is one class row per taught
 in fp16 for the default model, against 116 kB for the whole layer (issue 17's link budget). It
 depends on nothing the robot may have missed (no earlier head), so a lost head costs only
 itself. Without the masks a head is whole, as before.
+
+A head may also carry ``thresholds`` (float32, one per slot, NaN: none): the taught classes' score
+thresholds calibrated at the base (:mod:`shared.detection.calibrate`), which the robot's detector
+then uses in place of its own for those classes.
 """
 from __future__ import annotations
 
@@ -104,6 +108,14 @@ def head_message(predictor: CosineBoxPredictor, version: int, model_id: str, dty
         tensors["carried_box"] = _pack(carried_box, "bool")
     tensors.update({"cls_weight": _pack(w, dtype), "bbox_weight": _pack(bw, dtype), "bbox_bias": _pack(bb, dtype),
                     "active": _pack(predictor.active, "bool")})
+    own = getattr(predictor, "score_thresholds", {})
+    if own:
+        thr = torch.full((predictor.num_slots,), float("nan"))
+        for name, t in own.items():
+            slot = predictor.slot_of(name)
+            if slot is not None:
+                thr[slot] = float(t)
+        tensors["thresholds"] = _pack(thr, "float32")
     names = list(predictor.slot_names)
     return HeadUpdate(version=int(version), model_id=model_id, slot_names=names, scale=float(predictor.scale),
                       tensors=tensors, checksum=head_checksum(version, model_id, names, predictor.scale, tensors),
@@ -131,7 +143,7 @@ def predictor_from_head(msg: HeadUpdate, like: CosineBoxPredictor) -> CosineBoxP
     that carries only some rows takes the others from it, :func:`changed_slots`)."""
     if head_checksum(msg.version, msg.model_id, msg.slot_names, msg.scale, msg.tensors) != msg.checksum:
         raise HeadRejected("checksum mismatch")
-    need, optional = {"cls_weight", "bbox_weight", "bbox_bias", "active"}, {"carried", "carried_box"}
+    need, optional = {"cls_weight", "bbox_weight", "bbox_bias", "active"}, {"carried", "carried_box", "thresholds"}
     if not need <= set(msg.tensors) <= need | optional:
         raise HeadRejected(f"tensors {sorted(msg.tensors)}, expected {sorted(need)} (and optionally "
                            f"{' and '.join(sorted(optional))})")
@@ -168,7 +180,24 @@ def predictor_from_head(msg: HeadUpdate, like: CosineBoxPredictor) -> CosineBoxP
         p.bbox_pred.bias.copy_(bb)
     p.active = act.clone()
     p.slot_names = list(msg.slot_names)
+    p.score_thresholds = _thresholds(msg, act, n)
     return p.eval()
+
+
+def _thresholds(msg: HeadUpdate, active: torch.Tensor, n: int) -> dict[str, float]:
+    """The head's calibrated thresholds by class name (active slots with a number)."""
+    if "thresholds" not in msg.tensors:
+        return {}
+    spec = msg.tensors["thresholds"]
+    if spec["dtype"] not in ("float16", "float32"):
+        raise HeadRejected(f"thresholds: expected floats, got {spec['dtype']}")
+    t = _unpack(spec)
+    if tuple(t.shape) != (n,):
+        raise HeadRejected(f"thresholds: expected {n} (one per slot), got {tuple(t.shape)}")
+    given = ~torch.isnan(t)
+    if bool(((t[given] < 0) | (t[given] > 1)).any()):
+        raise HeadRejected("thresholds: a score threshold outside [0, 1]")
+    return {msg.slot_names[i]: float(t[i]) for i in range(n) if bool(given[i]) and bool(active[i]) and msg.slot_names[i]}
 
 
 def apply_head(model, msg: HeadUpdate, model_id: str, current_version: int,

@@ -401,6 +401,10 @@ class CosineBoxPredictor(nn.Module):
         nn.init.zeros_(self.bbox_pred.bias)
         self.slot_names: list[str] = [BACKGROUND, *class_names] + [""] * int(novel_capacity)
         self.register_buffer("active", torch.tensor([bool(s) for s in self.slot_names]))
+        # a taught class's score threshold, calibrated at the base (shared.detection.calibrate) and
+        # sent with the head; a class without one is boxed at the detector's own threshold. Not
+        # state: the checkpoint and the model id do not carry it.
+        self.score_thresholds: dict[str, float] = {}
 
     @property
     def num_slots(self) -> int:
@@ -820,14 +824,17 @@ def set_test_proposals(model: FasterRCNN, n: int) -> int:
 
 
 @torch.inference_mode()
-def detect(model: FasterRCNN, bgr: np.ndarray, score_thresh: float = 0.3) -> list[Detection]:
-    """Boxes in the frame's pixels, labels by slot name, scores >= ``score_thresh``."""
+def detect(model: FasterRCNN, bgr: np.ndarray, score_thresh: float = 0.3,
+           calibrated: bool = True) -> list[Detection]:
+    """Boxes in the frame's pixels, labels by slot name, scores >= ``score_thresh``, or >= the class's
+    own threshold where the last layer holds one (``score_thresholds``) and ``calibrated``."""
     model.eval()
     out = model([imagenet_rgb_tensor(bgr)])[0]
-    names = last_layer(model).slot_names
+    layer = last_layer(model)
+    names, own = layer.slot_names, getattr(layer, "score_thresholds", {}) if calibrated else {}
     dets = []
     for b, l, s in zip(out["boxes"].tolist(), out["labels"].tolist(), out["scores"].tolist()):
-        if s >= score_thresh and names[l]:
+        if names[l] and s >= own.get(names[l], score_thresh):
             dets.append(Detection([float(c) for c in b], names[l], float(s)))
     return dets
 

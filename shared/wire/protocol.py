@@ -531,6 +531,7 @@ class Detections(Message):
     height: UInt = 0
     latency_s: Float = 0.0          # frame stamp -> detections published
     informed: Names = field(default_factory=list)  # human-informed (not base) classes of the head
+    thresholds: Counters = field(default_factory=dict)  # class -> its calibrated score threshold, where the head gave one
 
 
 @message("trainer_status")
@@ -548,6 +549,8 @@ class TrainerStatus(Message):
     it_per_s: Float = 0.0
     annotations: UInt = 0
     bad_messages: UInt = 0          # annotations rejected (undecodable, or their image unreadable)
+    thresholds: Counters = field(default_factory=dict)  # taught class -> calibrated score threshold of the latest head
+    calibration_images: UInt = 0    # base photos the thresholds are calibrated on (shared.detection.calibrate)
 
 
 @message("frame_score")
