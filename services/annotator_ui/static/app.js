@@ -422,7 +422,10 @@ function renderStatus(st) {
     const rows = [["state", c.state], ["iteration", c.iteration], ["loss", typeof c.loss === "number" ? c.loss.toFixed(4) : c.loss],
                   ["head", c.head_version !== undefined ? `v${c.head_version}` : undefined], ["pool images", c.pool_images],
                   ["annotations", c.annotations],
-                  ["classes", c.classes && typeof c.classes === "object" ? Object.entries(c.classes).map(([k, v]) => `${k} ${v}`).join(", ") : undefined]]
+                  ["classes", c.classes && typeof c.classes === "object" ? Object.entries(c.classes).map(([k, v]) => `${k} ${v}`).join(", ") : undefined],
+                  // each taught class's score threshold on the robots, calibrated on base photos (docs/detector.md)
+                  ["thresholds", c.thresholds && typeof c.thresholds === "object" && Object.keys(c.thresholds).length
+                    ? Object.entries(c.thresholds).map(([k, v]) => `${k} ${Number(v).toFixed(2)}`).join(", ") : undefined]]
       .filter(([, v]) => v !== undefined && v !== "");
     if (!rows.length) rows.push(...Object.entries(c).slice(0, 8).map(([k, v]) => [k, String(v)]));
     el.trainer.replaceChildren(h("div", {class: "robot-head"}, dot(t.alive, ""), h("strong", {text: t.alive ? "running" : "not running"}),
