@@ -247,7 +247,8 @@ def bench_detector(quick: bool = False) -> dict:
         out.update(_delays(latency, any_box, t_head))
         out["head_payload_bytes"] = head_bytes
         # the same with the bare imprint as the first head (trainer.first_head_iters = 0, the
-        # behaviour before 2026-12-16): faster boxes, and boxes on half the frames without the class
+        # behaviour before 2026-12-16): it scores half the frames without the class high, so since the
+        # calibrated thresholds (2026-12-22) its own threshold is about 1 and its boxes wait for the next head
         latency, any_box, _, t_head = bench_annotation_to_detection(first_head_iters=0)
         out["bare_imprint"] = _delays(latency, any_box, t_head)
         own = last_layer(model)  # the model's own widths (a semantic model's last layer is wider)

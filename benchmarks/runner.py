@@ -105,8 +105,9 @@ def write_markdown(results: dict, path: Path) -> None:
                   "| annotation -> robot-side box of the new class on one of its instances (IoU >= 0.5), s "
                   f"(first box of it anywhere; head on the robot) | {_seconds(d['annotation_to_detection_s'])} "
                   f"({_seconds(d.get('annotation_to_any_box_s'))}; {d['annotation_to_robot_head_s']:.2f}) | <= 15 |",
-                  *([f"| the same with the bare imprint as the first head (trainer.first_head_iters = 0; it also "
-                     f"boxes about half the frames without the class, docs/detector.md) | "
+                  *([f"| the same with the bare imprint as the first head (trainer.first_head_iters = 0; it "
+                     f"scores about half the frames without the class high, so its calibrated threshold is about 1, "
+                     f"docs/detector.md) | "
                      f"{_seconds(b['annotation_to_detection_s'])} ({_seconds(b['annotation_to_any_box_s'])}; "
                      f"{b['annotation_to_robot_head_s']:.2f}) | |"] if (b := d.get("bare_imprint")) else []),
                   f"| head payload bytes as sent (now / 20 taught classes; a whole 20-class layer) | "

@@ -103,23 +103,29 @@ def test_representation_finds_a_class_the_box_head_knows_and_reports_every_kind(
 
 
 @pytest.mark.slow
-def test_same_object_boxes_the_annotated_stingray_again_and_lower_thresholds_box_more(capsys):
+def test_same_object_boxes_the_annotated_stingray_again_and_lower_thresholds_box_more(capsys, tmp_path):
+    import numpy as np
+    import torch
+
     from research import probe_same_object
+    from shared.detection.calibrate import threshold_at
 
     # the default replay's first 50 photos hold two moves over stingrays (photos 31 and 45): the
     # first is annotated, the second is the "other move of the class"
     assert probe_same_object.main(probe_args("--novel", "stingray", "--max-photos", 50, "--max-moves", 1,
                                              "--iterations", 3, "--thresholds", 0.5, 0.1,
-                                             "--false-alarm-every", 50)) == 0
+                                             "--false-alarm-every", 50, "--calibration-images", 12,
+                                             "--false-alarm-rates", 0.5, "--scores", tmp_path / "s.json")) == 0
     captured = capsys.readouterr()
     m = re.match(r"1 camera moves over photos of stingray; false alarms on (\d+) frames without them; "
-                 r"3 iterations, r = 3, base pool 8 images \(3-shot\)\n", captured.out)
+                 r"3 iterations, r = 3, base pool 8 images \(3-shot\), 12 calibration photos\n", captured.out)
     assert m and int(m.group(1)) > 5, captured.out
     assert re.search(r"probe: move 31 \(stingray\): \d+ of 10 later frames hit at 0.5, "
                      r"other moves of the class hit \d of 1", captured.err), captured.err
     rows = table(captured.out)
-    assert [(r["threshold"], r["class"], r["moves"]) for r in rows] == [
-        ("0.5", "stingray", "1"), ("0.5", "all", "1"), ("0.1", "stingray", "1"), ("0.1", "all", "1")]
+    assert [(r["threshold"].split(" (mean")[0], r["class"], r["moves"]) for r in rows] == [
+        ("0.5", "stingray", "1"), ("0.5", "all", "1"), ("0.1", "stingray", "1"), ("0.1", "all", "1"),
+        ("calibrated at 50.0%", "stingray", "1"), ("calibrated at 50.0%", "all", "1")]
     cols = ["later frames hit", "moves with a hit", "other moves of the class hit", "false alarms"]
     at = {r["threshold"]: [percent(r[c]) for c in cols] for r in rows if r["class"] == "all"}
     assert at["0.5"] == [percent(r[c]) for r in rows if r["class"] == "stingray" and r["threshold"] == "0.5"
@@ -127,6 +133,12 @@ def test_same_object_boxes_the_annotated_stingray_again_and_lower_thresholds_box
     assert all(lo >= hi for lo, hi in zip(at["0.1"], at["0.5"]))  # a lower threshold boxes no less
     later_hit, move_hit = at["0.1"][:2]
     assert later_hit > 0 and move_hit == 1.0  # the annotated stingray is boxed again in its own move
+    # the scores file holds what the table was made of: the calibrated row is the head's threshold at 50 %
+    moves = json.loads((tmp_path / "s.json").read_text())["moves"]
+    assert len(moves) == 1 and len(moves[0]["calibration"]) == 12 and len(moves[0]["later"]) == 10
+    t = threshold_at(torch.tensor(moves[0]["calibration"]), 0.5, 0.1)
+    calibrated = next(r for r in rows if r["threshold"].startswith("calibrated") and r["class"] == "all")
+    assert percent(calibrated["later frames hit"]) == round(np.mean(np.array(moves[0]["later"]) >= t), 2)
 
 
 def test_crop_embedder_cuts_the_box_with_its_context_clamped_to_the_photo():
