@@ -9,16 +9,15 @@ import torch
 
 from shared.detection.calibrate import Calibration, detector_rows, photo_scores, threshold_at
 from shared.detection.headsync import HeadRejected, apply_head, head_checksum, head_message
-from shared.detection.model import DetectorConfig, build_detector, detect, last_layer, model_id
+from shared.detection.model import detect, last_layer
 from shared.wire.protocol import HeadUpdate, decode
+from tests.tiny_detector import tiny as tiny_detector
 
 torch.set_num_threads(1)
-SMALL = DetectorConfig(input_size=128, rpn_post_nms_test=50, rpn_post_nms_train=64)
 
 
 def tiny():
-    torch.manual_seed(0)
-    return build_detector(["a", "b"], novel_capacity=2, config=SMALL, backbone_weights=None).eval()
+    return tiny_detector(novel_capacity=2)
 
 
 def photos(n, seed=0):

@@ -10,18 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from shared.detection.model import DetectorConfig, build_detector, last_layer, model_id
+from shared.detection.model import last_layer, model_id
 from shared.detection.headsync import apply_head
 from shared.wire.protocol import Annotation, HeadUpdate, TrainerStatus, decode
 from services.base.trainer import TrainerCore
+from tests.tiny_detector import tiny
 
 torch.set_num_threads(1)
-SMALL = DetectorConfig(input_size=128, rpn_post_nms_test=50, rpn_post_nms_train=64)
-
-
-def tiny():
-    torch.manual_seed(0)
-    return build_detector(["a", "b"], novel_capacity=1, config=SMALL, backbone_weights=None).eval()
 
 
 @pytest.fixture
