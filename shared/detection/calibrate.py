@@ -38,7 +38,8 @@ def detector_rows(model, bgr: np.ndarray) -> torch.Tensor:
 def photo_scores(predictor: CosineBoxPredictor, photos: Sequence[torch.Tensor], slots: Sequence[int]) -> torch.Tensor:
     """(photos, slots): each photo's highest score of each slot's class over its proposals, the
     softmax the detector's postprocess takes (NMS never removes a class's best box, so a photo gets
-    a box of the class at threshold ``t`` exactly when this is >= ``t``)."""
+    a box of the class at threshold ``t`` when this is >= ``t``; the postprocess also drops scores
+    under its 0.05 and boxes of almost no area)."""
     if not photos or not slots:
         return torch.zeros(len(photos), len(slots))
     out = []
