@@ -186,8 +186,10 @@ def test_heads_carry_thresholds_calibrated_on_base_photos_outside_the_pool(scene
     while core.cache_base_image():
         pass
     assert len(core.calibration.photos) == 3 and not core.caching and core.rejected == 0  # gone.jpg skipped
+    assert core.calibration_news()  # the last head had none: the loop publishes one now, trained on or not
     core.train(5.0, max_iters=3)
     head = decode(HeadUpdate, core.next_head())
+    assert not core.calibration_news()
     thr = core.predictor.score_thresholds
     assert set(thr) == {"ray"} and 0.1 <= thr["ray"] <= 1.0
     robot = tiny()

@@ -93,7 +93,10 @@ def test_annotation_to_robot_head_with_restarts(router, images, tmp_path):
                                         ("detector", "score_thresh"): 0.3})
 
     def trainer_core():
-        return TrainerCore(load_checkpoint(CKPT), tmp_path / "trainer", aquarium_dir(), idle_after_iters=300)
+        core = TrainerCore(load_checkpoint(CKPT), tmp_path / "trainer", aquarium_dir(), idle_after_iters=300)
+        base_images, _ = load_split(str(aquarium_dir()), ["train"], keep=core.base_classes)
+        core.queue_calibration_images(base_images, 12)  # cached in the loop, one a pass (the default is 120)
+        return core
 
     probe = open_session(cfg.zenoh)
     dets, heads = Mailbox(), Mailbox()
@@ -127,6 +130,11 @@ def test_annotation_to_robot_head_with_restarts(router, images, tmp_path):
         assert wait_until(lambda: trainer.core.version > v_before, 20)
         assert trainer.core.shots[NOVEL] == sum(im.labels.count(NOVEL) for im in shots)
         assert wait_until(lambda: robot.core.head_version == trainer.core.version, 20)
+        # once its calibration photos are cached the trainer sends a head with the class's threshold, though
+        # fine-tuning may have stopped by then (shared.detection.calibrate)
+        assert wait_until(lambda: not trainer.core.caching and NOVEL in robot.core.thresholds, 60), \
+            (trainer.core.caching, trainer.core.predictor.score_thresholds, robot.core.thresholds)
+        assert robot.core.thresholds == pytest.approx(trainer.core.predictor.score_thresholds, abs=1e-3)
         # heads on the wire are valid and small; versions are increasing
         versions = [decode(HeadUpdate, p).version for _, p in heads.drain()]
         assert versions and versions == sorted(versions)
@@ -145,7 +153,7 @@ def test_annotation_to_robot_head_with_restarts(router, images, tmp_path):
         assert wait_until(lambda: got.update({d.seq: d for d in (decode(Detections, p) for _, p in dets.drain())})
                           or len(got) == 3, 10), sorted(got)
         assert all(v_synced <= d.head_version <= trainer.core.version for d in got.values())   # it trains on
-        assert all(NOVEL in d.informed for d in got.values())
+        assert all(NOVEL in d.informed and NOVEL in d.thresholds for d in got.values())
         boxes = [b for d in got.values() for b in d.boxes if b["label"] == NOVEL]
         on = [b for d in got.values() for b in d.boxes if b["label"] == NOVEL and
               on_instance(b["box"], truth_of(held_out[d.seq].boxes.tolist(), held_out[d.seq].labels, NOVEL))]

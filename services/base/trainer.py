@@ -8,7 +8,9 @@ annotated images ``r`` times as often as each image of the base pool: an N-shot 
 class, ``trainer.base_shots``, cached one image a pass once the trainer runs) and published every
 ``head_period_s`` while it changes. Each head carries a score threshold per taught class, calibrated on
 ``trainer.calibration_images`` base photos outside the pool (cached after it, one a pass): where at most
-``calibration_false_alarms`` of them get a box of the class (shared.detection.calibrate). The head key is also a queryable, so a robot that
+``calibration_false_alarms`` of them get a box of the class (shared.detection.calibrate); a head also goes
+out when that calibration is cached, so the thresholds reach the robots though fine-tuning may have stopped.
+The head key is also a queryable, so a robot that
 (re)starts pulls the latest. The pool is durable: annotations are kept in
 ``{state_dir}/trainer/``, together with the head version, and replayed on restart (the UI also
 re-sends stored annotations when our liveliness token appears; ids make that harmless).
@@ -76,6 +78,7 @@ class TrainerCore:
         except ValueError as e:
             raise ConfigError(f"trainer.calibration_*: {e}") from None
         self.calibration_pending: list = []   # base photos still to score for it: queue_calibration_images
+        self.head_calibration = 0             # calibration photos the latest head's thresholds came from
         self.shots: dict[str, int] = {}
         self.version = 0
         self.iters_since_change = 0
@@ -238,6 +241,12 @@ class TrainerCore:
     def taught(self) -> list[str]:
         return [c for c in self.predictor.class_names if c not in self.base_classes]
 
+    def calibration_news(self) -> bool:
+        """The calibration has been cached since the latest head, which a taught class would want:
+        publish a head, or its robots keep boxing it at the old threshold until the next annotation."""
+        return (not self.calibration_pending and self.calibration.ready and bool(self.taught())
+                and self.head_calibration < len(self.calibration.photos))
+
     def calibrate(self) -> dict[str, float]:
         """Set and return the taught classes' calibrated thresholds ({} while the calibration has
         fewer than its ``min_images`` photos: the robots then box them at their own threshold)."""
@@ -248,6 +257,7 @@ class TrainerCore:
         """The current last layer as the next head version (encoded HeadUpdate), with the taught
         classes' thresholds calibrated for it (:meth:`calibrate`); persists the version."""
         self.calibrate()
+        self.head_calibration = len(self.calibration.photos)
         self.version += 1
         msg = head_message(self.predictor, self.version, self.model_id, self.head_dtype, self.ft.iteration,
                            reference=self.reference)
@@ -382,6 +392,8 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
                 steps = warmup - (first_head_at - core.ft.iteration)
                 first_head_at = None
                 publish(f"new class, {steps} iterations after its imprint; loss {core.ft.last_loss:.3f}")
+            elif first_head_at is None and core.calibration_news():
+                publish(f"calibration cached: {len(core.calibration.photos)} photos")
             elif core.changed_since_publish and first_head_at is None and now - last_pub >= period:
                 period = min(2 * period, max(t.head_period_s, t.head_period_max_s))
                 publish(f"iteration {core.ft.iteration}, loss {core.ft.last_loss:.3f}; next in {period:.0f} s")
