@@ -129,32 +129,27 @@ def main(argv=None) -> int:
                     moves.setdefault((si, c), []).append(i)
     moves = {k: [replay.frame(i) for i in v] for k, v in sorted(moves.items()) if len(v) >= 3}
     base_images, _ = load_split(dataset, ["train"], keep=base_layer.class_names)
-    # the calibration photos (drawn as the trainer draws them) never count as false-alarm frames
-    scout = TrainerCore(model, None, Path("."))
-    scout.queue_base_images(base_images, args.base_shots)
-    scout.queue_calibration_images(base_images, args.calibration_images)
-    calibration_paths = {str(Path(im.path).resolve()) for im in scout.calibration_pending}
+    # the base pool and the calibration photos, drawn as the trainer draws them and cached once (the frozen
+    # part is the same for every move); the calibration photos never count as false-alarm frames
+    t0 = time.time()
+    cached = TrainerCore(model, None, Path("."), ratio=args.ratio)
+    cached.queue_base_images(base_images, args.base_shots)
+    cached.queue_calibration_images(base_images, args.calibration_images)
+    calibration_paths = {str(Path(im.path).resolve()) for im in cached.calibration_pending}
+    while cached.cache_base_image():
+        pass
+    pool, calibration = list(cached.ft.pool.values()), cached.calibration.photos
     without = [replay.frame(i) for i in range(0, len(replay), args.false_alarm_every)
                if not set(novel) & frame_labels(replay, i)
                and str(Path(replay.source_of(i).path).resolve()) not in calibration_paths]
     probed = list(moves.items())[: args.max_moves or None]
     rows = []
-    pool = calibration = None  # the base pool's caches and the calibration's rows: the frozen part is the
-    # same for every move, so cached once
-    t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="probe-same-object-") as tmpdir:
         tmp = Path(tmpdir)
         for (segment, cls), frames in probed:
             model.roi_heads.box_predictor = copy.deepcopy(base_layer)  # every object starts from the base model
             core = TrainerCore(model, None, tmp, ratio=args.ratio)
-            if pool is None:
-                core.add_base_images(base_images, args.base_shots)
-                core.queue_calibration_images(base_images, args.calibration_images)
-                while core.cache_base_image():
-                    pass
-                pool, calibration = list(core.ft.pool.values()), core.calibration.photos
-            else:
-                core.add_base_caches(pool)
+            core.add_base_caches(pool)
             first = frames[0]
             cv2.imwrite(str(tmp / "scene.jpg"), first.image, [cv2.IMWRITE_JPEG_QUALITY, 85])
             box = truth_of(first.boxes, first.labels, cls)[0]
@@ -174,21 +169,22 @@ def main(argv=None) -> int:
                   f"other moves of the class hit {int((others >= t).sum())} of {len(others)}, "
                   f"false alarms {pct(share(alarms, t))} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     print(f"{len(rows)} camera moves over photos of {', '.join(novel)}; false alarms on {len(without)} frames "
-          f"without them; {args.iterations} iterations, r = {args.ratio:g}, base pool {len(pool or [])} images "
-          f"({args.base_shots}-shot), {len(calibration or [])} calibration photos")
+          f"without them; {args.iterations} iterations, r = {args.ratio:g}, base pool {len(pool)} images "
+          f"({args.base_shots}-shot), {len(calibration)} calibration photos")
     print("| threshold | class | moves | later frames hit | moves with a hit | other moves of the class hit | false alarms |")
     print("|---:|---|---:|---:|---:|---:|---:|")
     # a row per fixed threshold, then per calibration rate (each head at its own threshold: the mean shown)
-    settings = [(f"{t:g}", lambda r, t=t: t) for t in args.thresholds]
-    settings += [(f"calibrated at {q:.1%}", lambda r, q=q: threshold_at(r[4], q, args.floor)) for q in args.false_alarm_rates]
-    for name, thr in settings:
+    settings = [(f"{t:g}", False, lambda r, t=t: t) for t in args.thresholds]
+    settings += [(f"calibrated at {q:.1%}", True, lambda r, q=q: threshold_at(r[4], q, args.floor))
+                 for q in args.false_alarm_rates]
+    for name, calibrated, thr in settings:
         for c in novel + ["all"]:
             sel = [(r, thr(r)) for r in rows if c in ("all", r[0])]
             if sel:
                 later = np.array([share(r[1], t) for r, t in sel])
                 others = [share(r[3], t) for r, t in sel if len(r[3])]
                 alarms = [share(r[2], t) for r, t in sel if len(r[2])]
-                mean_t = "" if name[0].isdigit() else f" (mean {np.mean([t for _, t in sel]):.2f})"
+                mean_t = f" (mean {np.mean([t for _, t in sel]):.2f})" if calibrated else ""
                 print(f"| {name}{mean_t} | {c} | {len(sel)} | {later.mean():.0%} | {np.mean(later > 0):.0%} | "
                       f"{pct(np.mean(others)) if others else '-'} | {pct(np.mean(alarms)) if alarms else '-'} |")
     if args.scores:

@@ -9,19 +9,15 @@ import sys
 import numpy as np
 import torch
 
+from research.probe_same_object import share
 from shared.detection.calibrate import threshold_at
 
 RATES = [0.0, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.2]
 FIXED = [0.9, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2]
 
 
-def share(scores, t):
-    a = np.asarray(scores)
-    return float(np.mean(a >= t)) if len(a) else float("nan")
-
-
 def row(moves, thresholds):
-    pairs = list(zip(moves, thresholds))
+    pairs = [({k: np.asarray(v) for k, v in m.items() if isinstance(v, list)}, t) for m, t in zip(moves, thresholds)]
     return (np.mean([share(m["later"], t) for m, t in pairs]), np.nanmean([share(m["others"], t) for m, t in pairs]),
             np.mean([share(m["false_alarms"], t) for m, t in pairs]), np.mean(thresholds))
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import random
 import time
 from pathlib import Path
 
@@ -114,8 +115,6 @@ class TrainerCore:
         cached after the pool: photos with at least one base-class box (what their labels explain;
         one of a new class left unlabelled would only raise its threshold) and not in the pool (queue
         the pool first), drawn at random with ``seed``. Returns how many were queued."""
-        import random
-
         cand = [im for im in images if len(im.labels) and str(im.path) not in self.pool_paths]
         random.Random(f"calibration-{seed}").shuffle(cand)
         self.calibration_pending.extend(cand[:max(0, int(n))])
@@ -130,23 +129,22 @@ class TrainerCore:
         """Cache the next queued base image into the pool, or once the pool is done into the
         calibration; False if none was left. An unreadable image is logged and skipped (the pool or
         the calibration is smaller, nothing else changes)."""
-        if not self.base_pending:
-            if not self.calibration_pending:
-                return False
-            im = self.calibration_pending.pop(0)
-            try:
-                self.calibration.add(detector_rows(self.model, read_bgr(im.path)))
-            except (ValueError, OSError) as e:
-                log.warning("base image %s not readable, left out of the calibration: %s", im.path, e)
-            return True
-        key, im, idx = self.base_pending.pop(0)
+        if self.base_pending:
+            (key, im, idx), into = self.base_pending.pop(0), "pool"
+        elif self.calibration_pending:
+            im, into = self.calibration_pending.pop(0), "calibration"
+        else:
+            return False
         try:
             img = read_bgr(im.path)
         except (ValueError, OSError) as e:
-            log.warning("base image %s not readable, left out of the pool: %s", im.path, e)
+            log.warning("base image %s not readable, left out of the %s: %s", im.path, into, e)
             return True
-        self.add_base_caches([cache_image(self.model, img, im.boxes[idx], [im.labels[j] for j in idx], key=key,
-                                          kind="base")])
+        if into == "pool":
+            self.add_base_caches([cache_image(self.model, img, im.boxes[idx], [im.labels[j] for j in idx], key=key,
+                                              kind="base")])
+        else:
+            self.calibration.add(detector_rows(self.model, img))
         return True
 
     def add_base_caches(self, caches) -> None:
