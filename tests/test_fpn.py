@@ -414,7 +414,49 @@ def test_a_taught_class_reads_the_crops_in_the_cache_the_eval_and_on_the_robot(t
     assert torch.allclose(det["boxes"], full["boxes"], atol=1e-3) and torch.allclose(det["scores"], full["scores"], atol=1e-4)
 
 
+def test_spread_first_puts_the_best_that_an_nms_keeps_first_and_keeps_every_box():
+    from shared.detection.model import spread_first
+
+    boxes = torch.tensor([[0., 0, 10, 10], [1, 1, 11, 11], [50, 50, 60, 60], [2, 0, 12, 10], [80, 0, 90, 10]])
+    scores = torch.tensor([0.9, 0.8, 0.7, 0.6, 0.5])
+    b, s = spread_first(boxes, scores, 0.5, 2)
+    # boxes 1 and 3 overlap box 0 at IoU > 0.5: the two spread rows are boxes 0 and 2, the rest follow in order
+    assert b.tolist() == boxes[[0, 2, 1, 3, 4]].tolist() and s.tolist() == scores[[0, 2, 1, 3, 4]].tolist()
+    b, _ = spread_first(boxes, scores, 0.5, 10)  # fewer survivors than asked: they lead, nothing is lost
+    assert b.tolist() == boxes[[0, 2, 4, 1, 3]].tolist()
+    for iou, top in ((1.0, 2), (0.5, 0)):  # off
+        assert spread_first(boxes, scores, iou, top)[0] is boxes
+
+
+def test_spread_crops_crops_more_objects_with_the_same_proposals_and_base_detections(tmp_path):
+    from torchvision.ops import box_iou
+
+    from shared.detection.fewshot import frozen_forward
+    from shared.detection.model import spread_crops
+
+    _, crop = _crop_model(top=8)
+    spread = spread_crops(crop, 0.3)
+    assert spread.config.crop_nms == 0.3 and model_id(spread) != model_id(crop)
+    assert "crop_nms" not in crop.config.to_dict()  # models from before keep their id
+    img = _photo()
+    _, _, p0, _ = frozen_forward(crop, img)
+    _, _, p1, _ = frozen_forward(spread, img)
+    # the same proposals, reordered: the 8 cropped rows overlap each other at IoU <= 0.3 (the best 8 did not)
+    assert sorted(map(tuple, p0.tolist())) == sorted(map(tuple, p1.tolist()))
+    assert float(box_iou(p1[:8], p1[:8]).fill_diagonal_(0).max()) <= 0.3 + 1e-6
+    assert float(box_iou(p0[:8], p0[:8]).fill_diagonal_(0).max()) > 0.3
+    before, after = detect(crop, img, 0.0), detect(spread, img, 0.0)  # base rows do not read the crops
+    assert [(d.label, round(d.score, 5)) for d in before] == [(d.label, round(d.score, 5)) for d in after]
+    again = load_checkpoint(save_checkpoint(spread, tmp_path / "s.pt"), backbone_weights=None)
+    assert again.config == spread.config and again.rpn.spread_iou == 0.3 and again.rpn.spread_top == 8
+    with pytest.raises(ValueError, match="reads crops"):
+        spread_crops(_crop_model()[0])
+    with pytest.raises(ValueError, match="IoU"):
+        spread_crops(crop, 0.0)
+
+
 @pytest.mark.parametrize("change, message", [
+    (dict(crop=64, crop_nms=0.0), "crop needs"), (dict(crop=64, crop_nms=1.5), "crop needs"),
     (dict(crop=16), "crop needs"), (dict(crop=300), "crop needs"), (dict(crop=64, crop_top=0), "crop needs"),
     (dict(crop=64, crop_context=2.0), "crop needs"), (dict(crop=64, semantic=0), "crop needs"),
 ])

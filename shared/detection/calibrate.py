@@ -28,10 +28,10 @@ def detector_rows(model, bgr: np.ndarray) -> torch.Tensor:
     its test-time proposals, a crop model's crops for the best ``crop_top`` of them (always cropped
     here: the robot crops whenever a taught class reads the crops, which is when this is used)."""
     from shared.detection.fewshot import box_features, frozen_forward
+    from shared.detection.model import robot_crop_rows
 
     fm, il, props, _ = frozen_forward(model, bgr)
-    top = min(getattr(model.config, "crop_top", 0), len(props))
-    return box_features(model, fm, il, props, torch.arange(top)).to(torch.float16)
+    return box_features(model, fm, il, props, robot_crop_rows(model, len(props))).to(torch.float16)
 
 
 @torch.inference_mode()

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torchvision.models.detection.image_list import ImageList
 
-from shared.detection.model import CropRoIPool, feature_maps, imagenet_rgb_tensor, last_layer, read_bgr
+from shared.detection.model import CropRoIPool, feature_maps, imagenet_rgb_tensor, last_layer, read_bgr, robot_crop_rows
 from shared.data.datasets import load_dataset
 
 
@@ -168,7 +168,7 @@ def build_eval_cache(model, images: Sequence[LabelledImage], progress: bool = Tr
         fm = feature_maps(model, il.tensors)
         p, _ = model.rpn(il, fm)
         pool = model.roi_heads.box_roi_pool
-        rows = {"crop_rows": [range(min(pool.top, len(p[0])))]} if isinstance(pool, CropRoIPool) else {}
+        rows = {"crop_rows": [robot_crop_rows(model, len(p[0]))]} if isinstance(pool, CropRoIPool) else {}
         bf = model.roi_heads.box_head(pool(fm, p, il.image_sizes, **rows))  # a crop model's crops as on the robot
         props.append(p[0])
         feats.append(bf)

@@ -23,7 +23,8 @@ from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.roi_heads import fastrcnn_loss
 from torchvision.ops import box_iou
 
-from shared.detection.model import CosineBoxPredictor, CropRoIPool, feature_maps, imagenet_rgb_tensor, last_layer
+from shared.detection.model import (CosineBoxPredictor, CropRoIPool, feature_maps, imagenet_rgb_tensor, last_layer,
+                                    robot_crop_rows)
 
 FG_IOU = 0.5
 
@@ -83,8 +84,8 @@ def frozen_forward(model, bgr: np.ndarray, boxes: np.ndarray | None = None, n_pr
 def box_features(model, fm: dict, il: ImageList, boxes: torch.Tensor, crop_rows=None) -> torch.Tensor:
     """The box head's output (P, D) for ``boxes`` on the feature maps (frozen part).
 
-    A crop model (``DetectorConfig.crop``) embeds crops for the first ``crop_top`` boxes, as on
-    the robot, or for the rows ``crop_rows`` names (a training image: its best proposals and its
+    A crop model (``DetectorConfig.crop``) embeds crops for the rows the robot crops, or for the rows
+    ``crop_rows`` names (a training image: :func:`shared.detection.model.robot_crop_rows` and its
     ground-truth boxes)."""
     rh = model.roi_heads
     if crop_rows is not None and isinstance(rh.box_roi_pool, CropRoIPool):
@@ -99,9 +100,9 @@ def cache_image(model, bgr: np.ndarray, boxes: np.ndarray, labels: Sequence[str]
     n_proposals = n_proposals or model.config.rpn_post_nms_train
     fm, il, props, gt = frozen_forward(model, bgr, boxes, n_proposals)
     allp = torch.cat([props, gt])
-    # a crop model: the proposals the robot would crop (its best crop_top) and every ground-truth box
-    top = min(getattr(model.config, "crop_top", 0), len(props))
-    feats = box_features(model, fm, il, allp, torch.cat([torch.arange(top), len(props) + torch.arange(len(gt))]))
+    # a crop model: the proposals the robot would crop and every ground-truth box
+    rows = torch.cat([robot_crop_rows(model, len(props)), len(props) + torch.arange(len(gt))])
+    feats = box_features(model, fm, il, allp, rows)
     if len(gt):
         iou = box_iou(allp, gt)
         best, idx = iou.max(1)

@@ -91,11 +91,13 @@ class DetectorConfig:
                                        # proposals of a frame (the RPN's best); zero for the rest (CropRoIPool)
     crop_top: int = 30
     crop_context: float = 0.1
+    crop_nms: float = 1.0              # crop models: < 1 = the crop_top proposals cropped are the best that an
+                                       # NMS at this IoU keeps (spread over more objects; PyramidRPN), 1 = the best
 
     # Fields added after the first checkpoints, with the values that build the model those had: they
     # are left out of to_dict() (so of the model id) at those values, and older models keep their id.
     LATER_FIELDS: ClassVar[dict] = {"neck": "single", "fpn_channels": 128, "max_size": 0, "semantic": 0,
-                                    "crop": 0, "crop_top": 30, "crop_context": 0.1}
+                                    "crop": 0, "crop_top": 30, "crop_context": 0.1, "crop_nms": 1.0}
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()
@@ -228,11 +230,41 @@ MAX_SEMANTIC = 14
 MIN_CROP, MAX_CROP = 32, 224
 
 
+def spread_first(boxes: torch.Tensor, scores: torch.Tensor, iou: float, top: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``boxes`` (sorted by ``scores``, best first) reordered so that the first ``top`` are the best
+    that a greedy NMS at ``iou`` keeps, the rest following in their own order."""
+    from torchvision.ops import nms
+
+    if iou >= 1.0 or top <= 0 or len(boxes) <= 1:
+        return boxes, scores
+    first = nms(boxes, scores, float(iou))[:top]
+    rest = torch.ones(len(boxes), dtype=torch.bool, device=boxes.device)
+    rest[first] = False
+    order = torch.cat([first, torch.where(rest)[0]])
+    return boxes[order], scores[order]
+
+
 class PyramidRPN(RegionProposalNetwork):
-    """torchvision's RPN over the pyramid levels only (the semantic map and the image are not anchor levels)."""
+    """torchvision's RPN over the pyramid levels only (the semantic map and the image are not anchor levels).
+
+    ``spread_iou`` < 1 (a crop model's ``crop_nms``): each image's proposals are reordered so that its
+    first ``spread_top`` (the rows :class:`CropRoIPool` crops, whoever reads the proposals: the robot,
+    the fine-tuning and calibration caches, the evaluation) are spread by an NMS at that IoU instead
+    of crowding the best-scored objects. The set of proposals is the same, so base detections are too.
+    """
+
+    spread_iou: float = 1.0
+    spread_top: int = 0
 
     def forward(self, images, features, targets=None):
         return super().forward(images, OrderedDict((k, v) for k, v in features.items() if k not in NOT_LEVELS), targets)
+
+    def filter_proposals(self, proposals, objectness, image_shapes, num_anchors_per_level):
+        boxes, scores = super().filter_proposals(proposals, objectness, image_shapes, num_anchors_per_level)
+        if self.spread_iou < 1.0 and self.spread_top > 0:
+            pairs = [spread_first(b, s, self.spread_iou, self.spread_top) for b, s in zip(boxes, scores)]
+            boxes, scores = [b for b, _ in pairs], [s for _, s in pairs]
+        return boxes, scores
 
 
 class SemanticRoIPool(nn.Module):
@@ -273,6 +305,11 @@ class CropRoIPool(nn.Module):
         self.wanted = True
         self._features = [features]  # a plain list: the backbone owns these weights (no second state key)
 
+    def rows(self, n: int) -> torch.Tensor:
+        """The rows cropped among an image's ``n`` proposals: the first ``top`` (the RPN orders them:
+        best first, or spread by ``crop_nms``). Every cache that crops as the robot does asks here."""
+        return torch.arange(min(self.top, int(n)))
+
     def crop_boxes(self, boxes: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
         """``boxes`` grown by the context on each side, clipped to the image (before padding)."""
         h, w = image_size
@@ -300,12 +337,17 @@ class CropRoIPool(nn.Module):
             return pooled, sem
         image, start = features[IMAGE], 0
         for b, (boxes, size) in enumerate(zip(proposals, image_sizes)):
-            rows = (torch.arange(min(self.top, len(boxes))) if crop_rows is None
-                    else torch.as_tensor(crop_rows[b], dtype=torch.long))
+            rows = self.rows(len(boxes)) if crop_rows is None else torch.as_tensor(crop_rows[b], dtype=torch.long)
             if len(rows):
                 sem[start + rows] = self.embed(image[b:b + 1], boxes[rows], size).to(sem.dtype)
             start += len(boxes)
         return pooled, sem
+
+
+def robot_crop_rows(model: FasterRCNN, n: int) -> torch.Tensor:
+    """The rows of an image's ``n`` proposals that the robot's detector crops (none: not a crop model)."""
+    pool = model.roi_heads.box_roi_pool
+    return pool.rows(n) if isinstance(pool, CropRoIPool) else torch.arange(0)
 
 
 def sync_crop_need(model: FasterRCNN) -> bool:
@@ -586,10 +628,10 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     if not 0 <= cfg.semantic <= MAX_SEMANTIC:
         raise ValueError(f"semantic must be 0 (off) or a RoIAlign size 1..{MAX_SEMANTIC}, got {cfg.semantic}")
     if cfg.crop and not (cfg.semantic and MIN_CROP <= cfg.crop <= MAX_CROP and cfg.crop_top >= 1
-                         and 0 <= cfg.crop_context <= 1):
+                         and 0 <= cfg.crop_context <= 1 and 0 < cfg.crop_nms <= 1):
         raise ValueError(f"crop needs semantic features, a crop size {MIN_CROP}..{MAX_CROP} px, crop_top >= 1 and "
                          f"crop_context in [0, 1] (got crop {cfg.crop}, crop_top {cfg.crop_top}, "
-                         f"crop_context {cfg.crop_context}, semantic {cfg.semantic})")
+                         f"crop_context {cfg.crop_context}, crop_nms {cfg.crop_nms}, semantic {cfg.semantic})")
     backbone = FPNBackbone(features, cfg.fpn_channels, semantic=bool(cfg.semantic), crop=bool(cfg.crop))
     anchors = AnchorGenerator(sizes=tuple((s,) for s in cfg.anchor_sizes),
                               aspect_ratios=(tuple(cfg.aspect_ratios),) * levels)
@@ -602,6 +644,8 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     predictor = CosineBoxPredictor(rep + sem, class_names, novel_capacity, cfg.cosine_scale, split=rep if sem else 0)
     model = _assemble(backbone, anchors, roi_pool, box_head, predictor, cfg)
     model.rpn.__class__ = PyramidRPN  # same parameters and keys; it skips the semantic map
+    if cfg.crop:
+        model.rpn.spread_iou, model.rpn.spread_top = float(cfg.crop_nms), int(cfg.crop_top)
     if cfg.crop:  # FasterRCNN accepts only a MultiScaleRoIAlign as the pool, so it is wrapped afterwards
         model.roi_heads.box_roi_pool = CropRoIPool(roi_pool, features, cfg.crop, cfg.crop_top, cfg.crop_context)
     elif cfg.semantic:
@@ -668,6 +712,27 @@ def add_crop(model: FasterRCNN, size: int = 96, top: int = 30, context: float = 
                          backbone_weights=model.backbone.features)
     new.roi_heads.box_predictor = copy.deepcopy(last_layer(model))  # the same last layer, slots and all
     new.load_state_dict(model.state_dict())  # the same keys and shapes: the crops add no parameters
+    new.tuned_from = int(getattr(model, "tuned_from", 0))
+    new.meta = dict(getattr(model, "meta", {}))
+    return new.train(model.training)
+
+
+def spread_crops(model: FasterRCNN, iou: float = 0.5) -> FasterRCNN:
+    """A crop model that crops the best proposals an NMS at ``iou`` keeps (``DetectorConfig.crop_nms``)
+    instead of the best ``crop_top``: more objects of a frame get the ImageNet part at the same cost
+    (bench/proposals_crop_rows/). The same weights and last layer, so the same base detections; the
+    model id changes (a head tuned on the model before was tuned on other crops)."""
+    from dataclasses import replace
+
+    cfg = model.config
+    if not cfg.crop:
+        raise ValueError("spread_crops needs a model that reads crops (add_crop)")
+    if not 0 < float(iou) <= 1:
+        raise ValueError(f"the NMS IoU must be in (0, 1], got {iou!r}")
+    new = build_detector([], novel_capacity=0, config=replace(cfg, crop_nms=float(iou)),
+                         backbone_weights=model.backbone.features)
+    new.roi_heads.box_predictor = copy.deepcopy(last_layer(model))
+    new.load_state_dict(model.state_dict())
     new.tuned_from = int(getattr(model, "tuned_from", 0))
     new.meta = dict(getattr(model, "meta", {}))
     return new.train(model.training)
