@@ -196,6 +196,54 @@ def test_a_new_class_first_head_comes_after_the_warmup_steps(router, images, tmp
         probe.close()
 
 
+def test_a_first_head_is_fine_tuned_against_the_whole_pool_even_right_after_the_start(router, images, tmp_path):
+    """An annotation that arrives while the base pool is still being cached: the pool's images are cached
+    before its first head, whose warm-up steps all run against the whole pool (the calibration waits)."""
+    from services.base.trainer import queue_base_pool
+
+    shots, _ = images
+    warmup = 50
+    cfg = load_config(env={}).override({("zenoh", "connect"): [router], ("runtime", "state_dir"): str(tmp_path),
+                                        ("trainer", "head_period_s"): 60.0, ("trainer", "first_head_iters"): warmup,
+                                        ("trainer", "calibration_images"): 4})
+
+    class Recording(TrainerCore):
+        def on_annotation(self, key, payload, store=True):
+            self.pending_at_annotation = len(self.base_pending)
+            return super().on_annotation(key, payload, store)
+
+        def cache_base_image(self):
+            done = super().cache_base_image()
+            if done and not self.base_pending and not hasattr(self, "pool_done_at"):
+                self.pool_done_at = self.ft.iteration
+            return done
+
+        def next_head(self):
+            self.heads.append((len(self.base_pending), self.ft.iteration))
+            return super().next_head()
+
+    core = Recording(load_checkpoint(CKPT), tmp_path / "trainer", aquarium_dir(), idle_after_iters=2000)
+    core.heads = []
+    assert queue_base_pool(core, cfg.trainer) == len(core.base_pending) > 2
+    probe = open_session(cfg.zenoh)
+    heads = Mailbox()
+    sub = subscribe(probe, KEYS.head(), heads)
+    trainer = Running(run_trainer, cfg, core)
+    try:
+        time.sleep(1.0)  # the subscriptions meet; the pool's ~8 images take ~0.3 s each
+        put(probe, KEYS.annotation(), annotation(shots[0], 0).encode(), "control")
+        got = []
+        assert wait_until(lambda: got.extend(decode(HeadUpdate, p) for _, p in heads.drain()) or got, 30), \
+            "no head after the annotation"
+        assert core.pending_at_annotation > 0, "the pool was cached before the annotation: nothing was tested"
+        pending, iteration = core.heads[0]
+        assert pending == 0 and got[0].iteration == iteration == core.pool_done_at + warmup
+    finally:
+        trainer.close()
+        sub.undeclare()
+        probe.close()
+
+
 # -- bad input: real service processes, every subscribed key, every kind of bad payload --------
 STATUS_FAST = {"AIRINT__RUNTIME__STATUS_PERIOD_S": "0.2", "AIRINT__TRAINER__STATUS_PERIOD_S": "0.2"}
 

@@ -363,12 +363,17 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
                      f"; thresholds {', '.join(f'{c} {v:.2f}' for c, v in own.items())}" if own else "")
 
         while not stop.is_set():
-            # the base pool is cached one image a pass (one cache_image), between annotations and steps,
-            # but not while a new class waits for its first head (that head is due in about 0.4 s)
+            # the base pool is cached one image a pass (one cache_image), between annotations and steps;
+            # the calibration photos not while a new class waits for its first head (due in about 0.4 s),
+            # the pool's images even then, and that head's warm-up counts from the whole pool: fine-tuned
+            # against part of it, the first head would be another than the trainer's (a trainer annotated
+            # within seconds of its start)
             pooling = bool(core.base_pending)
-            if first_head_at is None and core.cache_base_image():
+            if (first_head_at is None or pooling) and core.cache_base_image():
                 if pooling and not core.base_pending:
                     log.info("base pool cached: %d images", sum(c.kind == "base" for c in core.ft.pool.values()))
+                    if first_head_at is not None:
+                        first_head_at = core.ft.iteration + warmup
                 elif not core.caching:
                     log.info("calibration cached: %d photos", len(core.calibration.photos))
             for key, payload in annotations.drain():
@@ -386,7 +391,8 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
             elif not core.caching:
                 annotations.wait(0.1)
             now = time.monotonic()
-            if first_head_at is not None and (core.ft.iteration >= first_head_at or not core.wants_training()):
+            if first_head_at is not None and not core.base_pending and (core.ft.iteration >= first_head_at
+                                                                        or not core.wants_training()):
                 steps = warmup - (first_head_at - core.ft.iteration)
                 first_head_at = None
                 publish(f"new class, {steps} iterations after its imprint; loss {core.ft.last_loss:.3f}")
