@@ -61,9 +61,16 @@ def main(argv=None) -> int:
             x, gt, _ = transformed_input(model, read_bgr(im.path), np.asarray(im.boxes, np.float32))
             fm = feature_maps(model, x)
             il = ImageList(x, [tuple(x.shape[-2:])])
+            by_count = {}  # proposals per count, the RPN run once for each
+
+            def proposals(n):
+                if n not in by_count:
+                    set_test_proposals(model, n)
+                    by_count[n] = model.rpn(il, fm)[0][0]
+                return by_count[n]
+
             if rules:
-                set_test_proposals(model, test_n)
-                props = model.rpn(il, fm)[0][0]
+                props = proposals(test_n)
                 # the RPN returns its proposals best first: a decreasing score keeps that order
                 rank = torch.arange(len(props), 0, -1, dtype=torch.float32)
                 for t, k in rules:
@@ -73,8 +80,7 @@ def main(argv=None) -> int:
                         crop_cov[(t, k)][c][1] += 1
                         crop_cov[(t, k)][c][0] += int(best[j] >= ON_INSTANCE_IOU)
             for n in args.proposals:
-                set_test_proposals(model, n)
-                props = model.rpn(il, fm)[0][0]
+                props = proposals(n)
                 best = box_iou(gt, props).max(1)[0] if len(props) else torch.zeros(len(gt))
                 for j, c in enumerate(im.labels):
                     covered[n][c][1] += 1
