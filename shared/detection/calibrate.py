@@ -5,7 +5,7 @@ with its false alarms (docs/detector.md, "A threshold per taught class"), so the
 robot applies to base and taught classes alike sits at a different point of each taught class's
 curve. The trainer therefore scores a set of base photos (none of them in its pool, each with base
 objects its labels explain) as the robot's detector would, the last layer's input cached once per
-photo (:func:`detector_rows`: the test proposals, the crops of the best ``crop_top``), and sets each
+photo (:func:`detector_rows`: the test proposals, the crops of the rows the robot crops), and sets each
 taught class's threshold where at most ``false_alarms`` of those photos get a box of it
 (:func:`threshold_at`). The thresholds travel with the head (``HeadUpdate`` tensor ``thresholds``,
 :mod:`shared.detection.headsync`) and :func:`shared.detection.model.detect` uses a class's in place
@@ -25,7 +25,7 @@ from shared.detection.model import CosineBoxPredictor
 @torch.inference_mode()
 def detector_rows(model, bgr: np.ndarray) -> torch.Tensor:
     """The last layer's input (P, D, fp16) for every proposal the robot's detector scores on ``bgr``:
-    its test-time proposals, a crop model's crops for the best ``crop_top`` of them (always cropped
+    its test-time proposals, a crop model's crops for the rows the robot crops (always cropped
     here: the robot crops whenever a taught class reads the crops, which is when this is used)."""
     from shared.detection.fewshot import box_features, frozen_forward
     from shared.detection.model import robot_crop_rows

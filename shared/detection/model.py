@@ -92,7 +92,8 @@ class DetectorConfig:
     crop_top: int = 30
     crop_context: float = 0.1
     crop_nms: float = 1.0              # crop models: < 1 = the crop_top proposals cropped are the best that an
-                                       # NMS at this IoU keeps (spread over more objects; PyramidRPN), 1 = the best
+                                       # NMS at this IoU keeps (PyramidRPN; measured, not the default:
+                                       # bench/crop_rows_spread/), 1 = the best
 
     # Fields added after the first checkpoints, with the values that build the model those had: they
     # are left out of to_dict() (so of the model id) at those values, and older models keep their id.
@@ -644,9 +645,8 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     predictor = CosineBoxPredictor(rep + sem, class_names, novel_capacity, cfg.cosine_scale, split=rep if sem else 0)
     model = _assemble(backbone, anchors, roi_pool, box_head, predictor, cfg)
     model.rpn.__class__ = PyramidRPN  # same parameters and keys; it skips the semantic map
-    if cfg.crop:
-        model.rpn.spread_iou, model.rpn.spread_top = float(cfg.crop_nms), int(cfg.crop_top)
     if cfg.crop:  # FasterRCNN accepts only a MultiScaleRoIAlign as the pool, so it is wrapped afterwards
+        model.rpn.spread_iou, model.rpn.spread_top = float(cfg.crop_nms), int(cfg.crop_top)
         model.roi_heads.box_roi_pool = CropRoIPool(roi_pool, features, cfg.crop, cfg.crop_top, cfg.crop_context)
     elif cfg.semantic:
         model.roi_heads.box_roi_pool = SemanticRoIPool(roi_pool, cfg.semantic)
@@ -707,11 +707,14 @@ def add_crop(model: FasterRCNN, size: int = 96, top: int = 30, context: float = 
         raise ValueError("add_crop needs a model with semantic features (train-base --semantic, add_semantic)")
     if cfg.crop:
         raise ValueError(f"the model already reads crops (size {cfg.crop})")
-    new = build_detector([], novel_capacity=0, config=replace(cfg, crop=int(size), crop_top=int(top),
-                                                              crop_context=float(context)),
-                         backbone_weights=model.backbone.features)
+    return _rebuilt(model, replace(cfg, crop=int(size), crop_top=int(top), crop_context=float(context)))
+
+
+def _rebuilt(model: FasterRCNN, config: DetectorConfig) -> FasterRCNN:
+    """``model`` built again with ``config``, which adds no parameters: the same weights and last layer."""
+    new = build_detector([], novel_capacity=0, config=config, backbone_weights=model.backbone.features)
     new.roi_heads.box_predictor = copy.deepcopy(last_layer(model))  # the same last layer, slots and all
-    new.load_state_dict(model.state_dict())  # the same keys and shapes: the crops add no parameters
+    new.load_state_dict(model.state_dict())  # the same keys and shapes
     new.tuned_from = int(getattr(model, "tuned_from", 0))
     new.meta = dict(getattr(model, "meta", {}))
     return new.train(model.training)
@@ -729,13 +732,7 @@ def spread_crops(model: FasterRCNN, iou: float = 0.5) -> FasterRCNN:
         raise ValueError("spread_crops needs a model that reads crops (add_crop)")
     if not 0 < float(iou) <= 1:
         raise ValueError(f"the NMS IoU must be in (0, 1], got {iou!r}")
-    new = build_detector([], novel_capacity=0, config=replace(cfg, crop_nms=float(iou)),
-                         backbone_weights=model.backbone.features)
-    new.roi_heads.box_predictor = copy.deepcopy(last_layer(model))
-    new.load_state_dict(model.state_dict())
-    new.tuned_from = int(getattr(model, "tuned_from", 0))
-    new.meta = dict(getattr(model, "meta", {}))
-    return new.train(model.training)
+    return _rebuilt(model, replace(cfg, crop_nms=float(iou)))
 
 
 def last_layer(model: FasterRCNN) -> CosineBoxPredictor:
