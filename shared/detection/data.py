@@ -16,7 +16,8 @@ import numpy as np
 import torch
 from torchvision.models.detection.image_list import ImageList
 
-from shared.detection.model import CropRoIPool, feature_maps, imagenet_rgb_tensor, last_layer, read_bgr, robot_crop_rows
+from shared.detection.model import (CropRoIPool, feature_maps, imagenet_rgb_tensor, last_layer, read_bgr,
+                                    robot_crop_rows)
 from shared.data.datasets import load_dataset
 
 
