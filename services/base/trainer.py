@@ -395,7 +395,7 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
                                                                         or not core.wants_training()):
                 steps = warmup - (first_head_at - core.ft.iteration)
                 first_head_at = None
-                publish(f"new class, {steps} iterations after its imprint; loss {core.ft.last_loss:.3f}")
+                publish(f"new class, {steps} iterations against the whole pool; loss {core.ft.last_loss:.3f}")
             elif first_head_at is None and core.calibration_news():
                 publish(f"calibration cached: {len(core.calibration.photos)} photos")
             elif core.changed_since_publish and first_head_at is None and now - last_pub >= period:

@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from shared.detection.model import CosineBoxPredictor
+from shared.detection.model import CosineBoxPredictor, robot_crop_rows
 
 
 @torch.inference_mode()
@@ -28,7 +28,6 @@ def detector_rows(model, bgr: np.ndarray) -> torch.Tensor:
     its test-time proposals, a crop model's crops for the rows the robot crops (always cropped
     here: the robot crops whenever a taught class reads the crops, which is when this is used)."""
     from shared.detection.fewshot import box_features, frozen_forward
-    from shared.detection.model import robot_crop_rows
 
     fm, il, props, _ = frozen_forward(model, bgr)
     return box_features(model, fm, il, props, robot_crop_rows(model, len(props))).to(torch.float16)

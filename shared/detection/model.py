@@ -48,7 +48,7 @@ from torchvision.models.detection import FasterRCNN
 from torchvision.models.detection.faster_rcnn import TwoMLPHead
 from torchvision.models.detection.rpn import AnchorGenerator, RegionProposalNetwork
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
-from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops import MultiScaleRoIAlign, nms
 from torchvision.ops.feature_pyramid_network import FeaturePyramidNetwork, LastLevelMaxPool
 
 from shared.detection.roialign import PyramidRoIAlign, fast_roi_align
@@ -234,8 +234,6 @@ MIN_CROP, MAX_CROP = 32, 224
 def spread_first(boxes: torch.Tensor, scores: torch.Tensor, iou: float, top: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``boxes`` (sorted by ``scores``, best first) reordered so that the first ``top`` are the best
     that a greedy NMS at ``iou`` keeps, the rest following in their own order."""
-    from torchvision.ops import nms
-
     if iou >= 1.0 or top <= 0 or len(boxes) <= 1:
         return boxes, scores
     first = nms(boxes, scores, float(iou))[:top]
