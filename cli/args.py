@@ -31,10 +31,12 @@ def train_base(p: argparse.ArgumentParser) -> None:
     p.add_argument("--joint", action="store_true",
                    help="--reduce learned: also backpropagate the box head's loss into it (about 2.7x slower on CPU)")
     p.add_argument("--init", default=None, metavar="CKPT",
-                   help="second stage: start from this trained base model (its reduction stays fixed)")
+                   help="second stage: start from this trained base model (the single neck keeps its 1x1 reduction; "
+                        "--neck fpn: a pyramid model, whose input size and channels the run keeps)")
     p.add_argument("--tune-from", type=int, default=0, metavar="BLOCK",
-                   help="with --init: also train the MobileNetV2 blocks from BLOCK on (14 = the last stage); "
-                        "their weights go into the checkpoint. 0 = the ImageNet features stay frozen")
+                   help="with --init: also train the MobileNetV2 blocks from BLOCK on (14 = the last stage; --neck "
+                        "fpn: up to block 17, and the crops keep ImageNet's blocks); their weights go into the "
+                        "checkpoint. 0 = the ImageNet features stay frozen")
     p.add_argument("--schedule", choices=("step", "cosine"), default="step",
                    help="lr schedule: warm-up then x0.1 at 70 %% and 90 %% (step), or a short warm-up and a cosine decay")
     p.add_argument("--input-size", type=int, default=320,

@@ -46,7 +46,7 @@ from torchvision.ops import box_iou
 from research.probe_representation import BG_IOU, FALSE_ALARMS, SCALE, prototypes, score_proposals
 from shared.detection.data import coco_ap, load_split, read_bgr, transformed_sample
 from shared.detection.fewshot import k_shot_images
-from shared.detection.model import feature_maps, last_layer, load_checkpoint
+from shared.detection.model import feature_maps, imagenet_features, last_layer, load_checkpoint
 from shared.paths import aquarium_dir, base_checkpoint
 
 MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     model = load_checkpoint(base_checkpoint(args.checkpoint)).eval()
     if not getattr(model.backbone, "semantic", False):
         ap.error("the checkpoint has no semantic part: this probe compares against the default model's last layer")
-    embed = CropEmbedder(model.backbone.features, args.crop_size, args.context)
+    embed = CropEmbedder(imagenet_features(model), args.crop_size, args.context)  # ImageNet's, if tuned
     train, _ = load_split(dataset, ["train"])
     eval_imgs, _ = load_split(dataset, ["valid", "test"], keep=novel)
     if args.max_eval_images:

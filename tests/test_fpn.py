@@ -178,11 +178,11 @@ def test_an_interrupted_fpn_run_resumes_where_it_stopped(real_data, tmp_path, mo
     real = fpn.batch_maps
     calls = []
 
-    def interrupt_third(entries):
+    def interrupt_third(*args):
         calls.append(1)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return real(entries)
+        return real(*args)
 
     monkeypatch.setattr(fpn, "batch_maps", interrupt_third)
     with pytest.raises(SystemExit, match="interrupted at iteration 2"):
@@ -213,8 +213,62 @@ def test_bad_semantic_flags_and_a_missing_or_torn_resume_state_are_refused(real_
     (tmp_path / "fpn.pt.resume").write_bytes(b"\x80\x02 torn")
     with pytest.raises(SystemExit, match="not a resumable run"):
         _airint([*SMALL, "--no-eval", "--resume", "--out", out])
-    with pytest.raises(SystemExit, match="one stage"):
+    with pytest.raises(SystemExit, match="second stage"):
         _airint([*SMALL, "--no-eval", "--tune-from", "14", "--out", out])
+
+
+def test_a_second_stage_tunes_the_pyramids_blocks_and_the_crops_keep_imagenets(real_data, tmp_path):
+    """``--init M.pt --tune-from B``: blocks B-17 train and go into the checkpoint; the crops (what new
+    classes are learnt from) are still embedded by ImageNet's own blocks, on the trainer and the robot."""
+    from shared.detection.model import imagenet_features
+    from shared.vision.weights import load_imagenet_features
+
+    first, second = tmp_path / "first.pt", tmp_path / "second.pt"
+    crop = ["--semantic", "1", "--crop", "48", "--crop-top", "5"]
+    assert _airint([*SMALL, "--no-eval", *crop, "--out", first]) == 0
+    m1 = load_checkpoint(first)
+    assert _airint([*SMALL, *crop, "--init", first, "--tune-from", "11", "--lr", "0.01", "--out", second]) == 0
+    m2 = load_checkpoint(second)
+    imagenet = load_imagenet_features("local")
+    assert m2.tuned_from == 11 and m2.config == m1.config
+    f2, crops = m2.backbone.features, imagenet_features(m2)
+    assert crops is not f2 and m2.roi_heads.box_roi_pool._features[0] is crops
+    for i in (4, 10):  # before the tuned blocks: ImageNet's
+        assert torch.equal(f2[i].conv[0][0].weight, imagenet[i].conv[0][0].weight)
+    for i in (11, 17):
+        assert not torch.allclose(f2[i].conv[0][0].weight, imagenet[i].conv[0][0].weight, atol=1e-3)
+        assert torch.equal(crops[i].conv[0][0].weight, imagenet[i].conv[0][0].weight)
+    assert model_id(m2) != model_id(m1) and model_id(load_checkpoint(second)) == model_id(m2)
+    assert not last_layer(m2).cls_weight[:, last_layer(m2).split:].any()  # still nothing trained reads the crops
+    card = (tmp_path / "second.md").read_text()
+    assert "two stages" in card and "--init STAGE1.pt --tune-from 11" in card and "blocks 11-17 tuned" in card
+    assert f"`{model_id(m2)}`" in card and "base AP" in card
+    # folded for the robot: the same detections, and the crops keep ImageNet's (folded) blocks
+    folded = copy.deepcopy(m2)
+    fold_batchnorm(folded)
+    assert imagenet_features(folded) is not folded.backbone.features
+    x = torch.rand(1, 3, 96, 96)
+    with torch.no_grad():
+        assert torch.allclose(imagenet_features(folded)(x), imagenet.eval()(x), atol=1e-3)
+
+
+def test_a_second_stage_refuses_a_foreign_start_and_an_imagenet_part_on_tuned_blocks(real_data, tmp_path):
+    out = tmp_path / "second.pt"
+    single = tmp_path / "single.pt"
+    save_checkpoint(build_detector(["fish", "jellyfish", "penguin", "shark"], config=DetectorConfig(input_size=128)),
+                    single)
+    with pytest.raises(SystemExit, match="starts from a pyramid model"):
+        _airint([*SMALL, "--no-eval", "--semantic", "0", "--init", single, "--tune-from", "11", "--out", out])
+    other = tmp_path / "other.pt"
+    save_checkpoint(build_detector(["fish"], config=dataclasses.replace(FPN, input_size=128)), other)
+    with pytest.raises(SystemExit, match="base classes"):
+        _airint([*SMALL, "--no-eval", "--semantic", "0", "--init", other, "--tune-from", "11", "--out", out])
+    with pytest.raises(SystemExit, match="needs --crop"):
+        _airint([*SMALL, "--no-eval", "--semantic", "1", "--init", other, "--tune-from", "11", "--out", out])
+    with pytest.raises(SystemExit, match="--tune-from must be in 1..17"):
+        _airint([*SMALL, "--no-eval", "--semantic", "0", "--base", "fish", "--init", other, "--tune-from", "18",
+                 "--out", out])
+    assert not out.exists()
 
 
 def test_committed_default_model_is_the_semantic_crop_pyramid_its_card_describes():

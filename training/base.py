@@ -117,9 +117,14 @@ def train(args) -> dict:
         raise SystemExit(f"--crop needs --semantic, a size {MIN_CROP}..{MAX_CROP}, --crop-top >= 1 and --crop-context "
                          f"in [0, 1] (got --crop {args.crop} --crop-top {args.crop_top} --crop-context {args.crop_context})")
     if args.neck == "fpn":
-        if args.init or args.tune_from or args.reduce != "pca" or args.joint:
-            raise SystemExit("--neck fpn trains in one stage on the frozen ImageNet maps: no --init, --tune-from, "
-                             "--reduce or --joint")
+        if args.reduce != "pca" or args.joint:
+            raise SystemExit("--neck fpn has no 1x1 reduction: no --reduce or --joint")
+        if args.tune_from and not args.init:
+            raise SystemExit("--tune-from is a second stage: give the trained pyramid model with --init")
+        if args.tune_from and args.semantic and not args.crop:
+            # --semantic alone reads ImageNet's last layer off the frame's stride-32 map, which the
+            # tuned blocks change; crops are embedded by a frozen copy of ImageNet's blocks instead
+            raise SystemExit("--tune-from with --semantic needs --crop (the ImageNet part must not read tuned blocks)")
         from training.fpn import train_fpn
 
         model, result = train_fpn(args, base, dataset, train_imgs, log_file)
@@ -268,7 +273,8 @@ def finish(model, result: dict, args, dataset, base, log_file) -> dict:
 def stage_command(r: dict) -> str:
     drop = " --other-images drop" if r.get("other_images") == "drop" else ""
     if r.get("neck") == "fpn":
-        return (f"airint train-base --neck fpn --input-size {r['input_size']} --max-size {r['max_size']} "
+        second = f" --init STAGE1.pt --tune-from {r['tune_from']}" if r.get("tune_from") else ""
+        return (f"airint train-base --neck fpn{second} --input-size {r['input_size']} --max-size {r['max_size']} "
                 f"--fpn-channels {r['fpn_channels']} --scales {' '.join(map(str, r['scales']))} "
                 f"--color-jitter {r['color_jitter']} --iters {r['iters']} --batch {r['batch']} "
                 f"--optimizer {r['optimizer']} --lr {r['lr']} --schedule {r['schedule']}{drop}"
@@ -298,6 +304,15 @@ def frozen_stage_text(r: dict) -> str:
             f"  Seed {r['seed']}.")
 
 
+def fpn_schedule_text(r: dict) -> str:
+    return (f"{r['iters']} iterations, batch {r['batch']} photos, {'AdamW' if r['optimizer'] == 'adamw' else 'SGD'} "
+            f"lr {r['lr']} ({r['schedule']} schedule), weight decay 1e-4; the {'inputs' if r.get('tune_from') else 'frozen maps'} of\n"
+            f"  {r['cache_copies']} training copies cached ({r['cache_seconds']} s: short sides {r['scales']}, each "
+            f"plain and mirrored, all but the first colour-jittered by {r['color_jitter']}),\n"
+            f"  training {r['train_seconds']} s on {r['threads']} CPU thread(s)"
+            f"{' (resumed at iteration %d)' % r['resumed_at'] if r.get('resumed_at') else ''}. Seed {r['seed']}.")
+
+
 def semantic_text(r: dict) -> str:
     if not r.get("semantic"):
         return ""
@@ -315,7 +330,25 @@ def semantic_text(r: dict) -> str:
 def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
     ap = r.get("base_ap", {})
     s1 = r.get("stage1")
-    if s1:
+    if r.get("neck") == "fpn":
+        schedule_text = fpn_schedule_text(r)
+        reproduce = f"`{stage_command(r)}`"
+        frozen_text = "(frozen, not in this file: fetched at setup by `make setup`)"
+        if s1:
+            ap1 = s1.get("base_ap", {})
+            t = r["tune_from"]
+            schedule_text = (
+                f"two stages.\n  1. `{stage_command(s1)}` (sha256 of its output `{s1['sha256'][:16]}...`, base AP "
+                f"{ap1.get('AP', float('nan')):.1f} / AP50 {ap1.get('AP50', float('nan')):.1f}):\n     "
+                + fpn_schedule_text(s1).replace("\n  ", "\n     ") + "\n"
+                f"  2. From that model, MobileNetV2 blocks {t}-17 also train, with the pyramid, the RPN, the box head and\n"
+                f"     the last layer (BatchNorm statistics kept; the inputs of block {t} cached): "
+                + fpn_schedule_text(r).replace("\n  ", "\n     ") + "\n"
+                f"     The tuned blocks are in this file (fp16); the crops are still embedded by ImageNet's own blocks.")
+            reproduce = f"`{stage_command(s1)} --out STAGE1.pt`, then\n`{stage_command(r)}`"
+            frozen_text = (f"(blocks 0-{t - 1} frozen; blocks {t}-17 tuned and in this file; all 19 ImageNet blocks, "
+                           f"fetched at setup by `make setup`, embed the crops)" if t else frozen_text)
+    elif s1:
         ap1 = s1.get("base_ap", {})
         schedule_text = (
             f"two stages.\n  1. Frozen ImageNet features (`{stage_command(s1)}`, sha256 of its output\n"
@@ -331,15 +364,6 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
             reproduce = f"`make base-model-single` (= {reproduce})"
         frozen_text = (f"(blocks 0-{r['tune_from'] - 1} frozen, not in this file: fetched at setup by `make setup`; "
                        f"blocks {r['tune_from']}-18 tuned)")
-    elif r.get("neck") == "fpn":
-        schedule_text = (f"{r['iters']} iterations, batch {r['batch']} photos, {'AdamW' if r['optimizer'] == 'adamw' else 'SGD'} "
-                         f"lr {r['lr']} ({r['schedule']} schedule), weight decay 1e-4; the frozen maps of\n"
-                         f"  {r['cache_copies']} training copies cached ({r['cache_seconds']} s: short sides {r['scales']}, each "
-                         f"plain and mirrored, all but the first colour-jittered by {r['color_jitter']}),\n"
-                         f"  training {r['train_seconds']} s on {r['threads']} CPU thread(s)"
-                         f"{' (resumed at iteration %d)' % r['resumed_at'] if r.get('resumed_at') else ''}. Seed {r['seed']}.")
-        reproduce = f"`{stage_command(r)}`"
-        frozen_text = "(frozen, not in this file: fetched at setup by `make setup`)"
     else:
         schedule_text = frozen_stage_text(r)
         reproduce = f"`{stage_command(r)}`"

@@ -555,8 +555,12 @@ def imagenet_rgb_tensor(bgr: np.ndarray) -> torch.Tensor:
 
 
 def build_detector(class_names: Sequence[str], novel_capacity: int = 10, config: DetectorConfig | None = None,
-                   backbone_weights: str | nn.Module | None = "local") -> FasterRCNN:
-    """Assemble the detector from its parts. ``backbone_weights=None`` -> random features (tests)."""
+                   backbone_weights: str | nn.Module | None = "local", imagenet: nn.Module | None = None) -> FasterRCNN:
+    """Assemble the detector from its parts. ``backbone_weights=None`` -> random features (tests).
+
+    ``imagenet``: the untouched ImageNet blocks a crop model embeds its crops with, where the
+    backbone's own blocks were tuned (:func:`keep_imagenet`); default: the backbone's features.
+    """
     cfg = config or DetectorConfig()
     if isinstance(backbone_weights, nn.Module):
         features = backbone_weights
@@ -570,7 +574,7 @@ def build_detector(class_names: Sequence[str], novel_capacity: int = 10, config:
         plain.dilated_stride16 = features.dilated_stride16
         features = plain
     if cfg.neck == "fpn":
-        return _build_fpn_detector(class_names, novel_capacity, cfg, features)
+        return _build_fpn_detector(class_names, novel_capacity, cfg, features, imagenet)
     if cfg.neck != "single":
         raise ValueError(f"neck must be 'single' or 'fpn', got {cfg.neck!r}")
     if cfg.semantic:
@@ -615,7 +619,7 @@ def _assemble(backbone: nn.Module, anchors: AnchorGenerator, roi_pool: MultiScal
 
 
 def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: DetectorConfig,
-                        features: nn.Sequential) -> FasterRCNN:
+                        features: nn.Sequential, imagenet: nn.Sequential | None = None) -> FasterRCNN:
     """The multi-scale detector: :class:`FPNBackbone`, one anchor size per pyramid level."""
     if cfg.backbone_stride != 32 or cfg.skip_block:
         raise ValueError("neck 'fpn' reads strides 8/16/32 itself: it needs backbone_stride 32 and skip_block 0")
@@ -645,10 +649,39 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     model.rpn.__class__ = PyramidRPN  # same parameters and keys; it skips the semantic map
     if cfg.crop:  # FasterRCNN accepts only a MultiScaleRoIAlign as the pool, so it is wrapped afterwards
         model.rpn.spread_iou, model.rpn.spread_top = float(cfg.crop_nms), int(cfg.crop_top)
-        model.roi_heads.box_roi_pool = CropRoIPool(roi_pool, features, cfg.crop, cfg.crop_top, cfg.crop_context)
+        model.roi_heads.box_roi_pool = CropRoIPool(roi_pool, imagenet if imagenet is not None else features,
+                                                   cfg.crop, cfg.crop_top, cfg.crop_context)
     elif cfg.semantic:
         model.roi_heads.box_roi_pool = SemanticRoIPool(roi_pool, cfg.semantic)
+    if imagenet is not None and imagenet is not features:
+        model._imagenet = [imagenet]
     return model
+
+
+def imagenet_features(model: FasterRCNN) -> nn.Sequential:
+    """The ImageNet MobileNetV2 blocks as ImageNet trained them: what a crop model embeds its crops
+    with. The backbone's own features, unless base training tuned some of them (``tuned_from``):
+    then the frozen copy :func:`keep_imagenet` kept beside them."""
+    kept = getattr(model, "_imagenet", None)
+    return kept[0] if kept else model.backbone.features
+
+
+def keep_imagenet(model: FasterRCNN) -> nn.Sequential:
+    """Keep a frozen copy of the backbone's (still ImageNet) features for the crops, before blocks
+    of the backbone change (base training tunes them, or a checkpoint's tuned blocks are loaded).
+
+    The new classes are learnt from the crops' ImageNet embedding, which base training must not
+    erase (docs/detector.md); the frame's pyramid reads the tuned blocks. The copy is a plain
+    attribute, not a submodule: the checkpoint and the model id do not hold it (setup fetches it).
+    """
+    kept = copy.deepcopy(model.backbone.features).eval()
+    for p in kept.parameters():
+        p.requires_grad_(False)
+    model._imagenet = [kept]
+    pool = model.roi_heads.box_roi_pool
+    if isinstance(pool, CropRoIPool):
+        pool._features = [kept]
+    return kept
 
 
 def add_semantic(model: FasterRCNN, size: int = 1) -> FasterRCNN:
@@ -668,7 +701,7 @@ def add_semantic(model: FasterRCNN, size: int = 1) -> FasterRCNN:
         raise ValueError(f"the model already has semantic features (size {cfg.semantic})")
     old = last_layer(model)
     new = build_detector([], novel_capacity=0, config=replace(cfg, semantic=int(size)),
-                         backbone_weights=model.backbone.features)
+                         backbone_weights=model.backbone.features, imagenet=imagenet_features(model))
     state = {k: v for k, v in model.state_dict().items() if not k.startswith("roi_heads.box_predictor.")}
     missing, unexpected = new.load_state_dict(state, strict=False)
     missing = [k for k in missing if not k.startswith("roi_heads.box_predictor.")]
@@ -710,7 +743,8 @@ def add_crop(model: FasterRCNN, size: int = 96, top: int = 30, context: float = 
 
 def _rebuilt(model: FasterRCNN, config: DetectorConfig) -> FasterRCNN:
     """``model`` built again with ``config``, which adds no parameters: the same weights and last layer."""
-    new = build_detector([], novel_capacity=0, config=config, backbone_weights=model.backbone.features)
+    new = build_detector([], novel_capacity=0, config=config, backbone_weights=model.backbone.features,
+                         imagenet=imagenet_features(model))
     new.roi_heads.box_predictor = copy.deepcopy(last_layer(model))  # the same last layer, slots and all
     new.load_state_dict(model.state_dict())  # the same keys and shapes
     new.tuned_from = int(getattr(model, "tuned_from", 0))
@@ -780,17 +814,21 @@ def fold_batchnorm(model: FasterRCNN) -> int:
     if getattr(model, "folded_from_id", None):
         return 0
     ident = model_id(model)
-    features = model.backbone.features.eval()
     folded = 0
-    for seq in [m for m in features.modules() if isinstance(m, nn.Sequential)]:
-        kids = list(seq.children())
-        for i in range(len(kids) - 1):
-            if isinstance(kids[i], nn.Conv2d) and isinstance(kids[i + 1], nn.BatchNorm2d):
-                seq[i] = fuse_conv_bn_eval(kids[i], kids[i + 1])
-                seq[i + 1] = nn.Identity()
-                folded += 1
-    for p in features.parameters():
-        p.requires_grad_(False)
+    parts = [model.backbone.features]
+    if imagenet_features(model) is not parts[0]:  # a tuned model's crops run the ImageNet copy
+        parts.append(imagenet_features(model))
+    for features in parts:
+        features.eval()
+        for seq in [m for m in features.modules() if isinstance(m, nn.Sequential)]:
+            kids = list(seq.children())
+            for i in range(len(kids) - 1):
+                if isinstance(kids[i], nn.Conv2d) and isinstance(kids[i + 1], nn.BatchNorm2d):
+                    seq[i] = fuse_conv_bn_eval(kids[i], kids[i + 1])
+                    seq[i + 1] = nn.Identity()
+                    folded += 1
+        for p in features.parameters():
+            p.requires_grad_(False)
     model.folded_from_id = ident
     return folded
 
@@ -845,6 +883,8 @@ def load_checkpoint(path: str | Path, backbone_weights: str | nn.Module | None =
     pred.grow(len(slots) - pred.num_slots)
     pred.slot_names = list(slots)
     state = {k: v.float() if v.is_floating_point() else v for k, v in blob["state"].items()}
+    if int(blob.get("tuned_from", 0)) and cfg.neck == "fpn":
+        keep_imagenet(model)  # the crops keep ImageNet's blocks; the file's tuned ones go to the pyramid
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as e:  # same names, other shapes: another architecture's weights
