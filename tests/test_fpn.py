@@ -271,8 +271,9 @@ def test_a_second_stage_refuses_a_foreign_start_and_an_imagenet_part_on_tuned_bl
     assert not out.exists()
 
 
-def test_committed_default_model_is_the_semantic_crop_pyramid_its_card_describes():
-    """models/base/aquarium-mnv2-fpn.pt (`make base-model`), the default: loads on the CPU, is what its card says."""
+def test_committed_default_model_is_the_tuned_semantic_crop_pyramid_its_card_describes():
+    """models/base/aquarium-mnv2-fpn.pt (`make base-model`), the default: loads on the CPU, is what its card says:
+    stage 1 (committed beside it) with MobileNetV2 blocks 4-17 tuned, base AP50 >= 55 (the issue's target)."""
     import hashlib
     import re
 
@@ -292,7 +293,14 @@ def test_committed_default_model_is_the_semantic_crop_pyramid_its_card_describes
     assert model.config.neck == "fpn" and model.config.semantic == 1 and f"`{model_id(model)}`" in card
     assert (model.config.crop, model.config.crop_top) == (96, 30)  # the ImageNet part read from crops
     assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
+    assert model.tuned_from == 4 and "blocks 4-17 tuned" in card
     ap50 = float(re.search(r"mean \*\*\d+\.\d / (\d+\.\d)\*\*", card).group(1))
+    assert ap50 >= 55.0
+    stage1 = ckpt.with_name("aquarium-mnv2-fpn-stage1.pt")
+    assert hashlib.sha256(stage1.read_bytes()).hexdigest()[:16] in card  # the card names the stage it started from
+    first = load_checkpoint(stage1)
+    assert first.tuned_from == 0 and first.config == model.config
+    ap50 = float(re.search(r"mean \*\*\d+\.\d / (\d+\.\d)\*\*", stage1.with_suffix(".md").read_text()).group(1))
     assert ap50 >= 45.0  # the frozen-backbone probe's 45.3, within its rounding
 
 

@@ -346,6 +346,8 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
                 + fpn_schedule_text(r).replace("\n  ", "\n     ") + "\n"
                 f"     The tuned blocks are in this file (fp16); the crops are still embedded by ImageNet's own blocks.")
             reproduce = f"`{stage_command(s1)} --out STAGE1.pt`, then\n`{stage_command(r)}`"
+            if r.get("other_images", "background") == "background":  # the Makefile's recipe
+                reproduce = f"`make base-model` (= {reproduce})"
             frozen_text = (f"(blocks 0-{t - 1} frozen; blocks {t}-17 tuned and in this file; all 19 ImageNet blocks, "
                            f"fetched at setup by `make setup`, embed the crops)" if t else frozen_text)
     elif s1:
