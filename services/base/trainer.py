@@ -46,7 +46,7 @@ class TrainerCore:
     def __init__(self, model, state_dir: Path | None, image_root: Path, ratio: float = 3.0, lr: float = 0.01,
                  batch: int = 4, idle_after_iters: int = 10000, head_dtype: str = "float16", seed: int = 0,
                  imprint: str = "centred", fixed: str = "base", regression: str = "base-mean",
-                 calibration_false_alarms: float = 0.075, calibration_floor: float = 0.1,
+                 calibration_false_alarms: float = 0.05, calibration_floor: float = 0.1,
                  calibration_min_images: int = 10):
         if imprint not in ("centred", "plain"):
             raise ConfigError(f"trainer.imprint must be \"centred\" or \"plain\", got {imprint!r}")
