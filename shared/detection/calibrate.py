@@ -61,7 +61,7 @@ def threshold_at(scores: torch.Tensor, false_alarms: float, floor: float) -> flo
 class Calibration:
     """The calibration photos' rows and the thresholds they give (``min_images`` before any)."""
 
-    def __init__(self, false_alarms: float = 0.075, floor: float = 0.1, min_images: int = 10):
+    def __init__(self, false_alarms: float = 0.05, floor: float = 0.1, min_images: int = 10):
         if not 0.0 <= false_alarms < 1.0:
             raise ValueError(f"false_alarms must be in [0, 1), got {false_alarms!r}")
         if not 0.0 <= floor <= 1.0:
