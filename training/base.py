@@ -327,6 +327,19 @@ def semantic_text(r: dict) -> str:
                f"robot crops only while\na taught class reads the part." if r.get("crop") else ""))
 
 
+def two_stages(s1: dict, r: dict, first: str, second: str, target: str) -> tuple[str, str]:
+    """A two-stage card's schedule (stage 1's command, file and AP, then ``first`` and ``second``) and its
+    reproduce line (``make target`` where the Makefile's recipe is it)."""
+    ap1 = s1.get("base_ap", {})
+    schedule = (f"two stages.\n  1. `{stage_command(s1)}` (sha256 of its output `{s1['sha256'][:16]}...`, base AP "
+                f"{ap1.get('AP', float('nan')):.1f} / AP50 {ap1.get('AP50', float('nan')):.1f}):\n     "
+                + first.replace("\n  ", "\n     ") + "\n  2. " + second)
+    reproduce = f"`{stage_command(s1)} --out STAGE1.pt`, then\n`{stage_command(r)}`"
+    if r.get("other_images", "background") == "background":  # the Makefile's recipe
+        reproduce = f"`make {target}` (= {reproduce})"
+    return schedule, reproduce
+
+
 def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
     ap = r.get("base_ap", {})
     s1 = r.get("stage1")
@@ -335,35 +348,25 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
         reproduce = f"`{stage_command(r)}`"
         frozen_text = "(frozen, not in this file: fetched at setup by `make setup`)"
         if s1:
-            ap1 = s1.get("base_ap", {})
             t = r["tune_from"]
-            schedule_text = (
-                f"two stages.\n  1. `{stage_command(s1)}` (sha256 of its output `{s1['sha256'][:16]}...`, base AP "
-                f"{ap1.get('AP', float('nan')):.1f} / AP50 {ap1.get('AP50', float('nan')):.1f}):\n     "
-                + fpn_schedule_text(s1).replace("\n  ", "\n     ") + "\n"
-                f"  2. From that model, MobileNetV2 blocks {t}-17 also train, with the pyramid, the RPN, the box head and\n"
+            schedule_text, reproduce = two_stages(
+                s1, r, fpn_schedule_text(s1),
+                f"From that model, MobileNetV2 blocks {t}-17 also train, with the pyramid, the RPN, the box head and\n"
                 f"     the last layer (BatchNorm statistics kept; the inputs of block {t} cached): "
                 + fpn_schedule_text(r).replace("\n  ", "\n     ") + "\n"
-                f"     The tuned blocks are in this file (fp16); the crops are still embedded by ImageNet's own blocks.")
-            reproduce = f"`{stage_command(s1)} --out STAGE1.pt`, then\n`{stage_command(r)}`"
-            if r.get("other_images", "background") == "background":  # the Makefile's recipe
-                reproduce = f"`make base-model` (= {reproduce})"
+                f"     The tuned blocks are in this file (fp16); the crops are still embedded by ImageNet's own blocks.",
+                "base-model")
             frozen_text = (f"(blocks 0-{t - 1} frozen; blocks {t}-17 tuned and in this file; all 19 ImageNet blocks, "
                            f"fetched at setup by `make setup`, embed the crops)" if t else frozen_text)
     elif s1:
-        ap1 = s1.get("base_ap", {})
-        schedule_text = (
-            f"two stages.\n  1. Frozen ImageNet features (`{stage_command(s1)}`, sha256 of its output\n"
-            f"     `{s1['sha256'][:16]}...`, base AP {ap1.get('AP', float('nan')):.1f} / AP50 {ap1.get('AP50', float('nan')):.1f}): "
-            + frozen_stage_text(s1).replace("\n  ", "\n     ") + "\n"
-            f"  2. From that model, MobileNetV2 blocks {r['tune_from']}-18{' (the last stage)' if r['tune_from'] == 14 else ''} also train, with the RPN, the box head\n"
+        schedule_text, reproduce = two_stages(
+            s1, r, frozen_stage_text(s1),
+            f"From that model, MobileNetV2 blocks {r['tune_from']}-18{' (the last stage)' if r['tune_from'] == 14 else ''} also train, with the RPN, the box head\n"
             f"     and the last layer (the 1x1 reduction stays): {r['iters']} iterations, batch {r['batch']}, {'AdamW' if r['optimizer'] == 'adamw' else 'SGD'} lr {r['lr']}\n"
             f"     ({r['schedule']} schedule), weight decay 1e-4, BatchNorm statistics kept; the inputs of block\n"
             f"     {r['tune_from']} cached ({r['cache_seconds']} s), training {r['train_seconds']} s on {r['threads']} CPU thread(s). "
-            f"The tuned blocks are in\n     this file ({'fp16'}); the earlier ones are the ImageNet weights.")
-        reproduce = (f"`{stage_command(s1)} --out STAGE1.pt`, then\n`{stage_command(r)}`")
-        if r.get("other_images", "background") == "background":  # the Makefile's recipe
-            reproduce = f"`make base-model-single` (= {reproduce})"
+            f"The tuned blocks are in\n     this file (fp16); the earlier ones are the ImageNet weights.",
+            "base-model-single")
         frozen_text = (f"(blocks 0-{r['tune_from'] - 1} frozen, not in this file: fetched at setup by `make setup`; "
                        f"blocks {r['tune_from']}-18 tuned)")
     else:
