@@ -252,6 +252,37 @@ def test_a_second_stage_tunes_the_pyramids_blocks_and_the_crops_keep_imagenets(r
         assert torch.allclose(imagenet_features(folded)(x), imagenet.eval()(x), atol=1e-3)
 
 
+def test_an_interrupted_second_stage_resumes_with_its_tuned_blocks(real_data, tmp_path, monkeypatch):
+    import training.fpn as fpn
+
+    first, out = tmp_path / "first.pt", tmp_path / "second.pt"
+    assert _airint([*SMALL, "--no-eval", "--semantic", "0", "--out", first]) == 0
+    second = [*SMALL, "--no-eval", "--semantic", "0", "--init", first, "--tune-from", "14", "--lr", "0.01",
+              "--out", out]
+    real, calls = fpn.batch_maps, []
+
+    def interrupt_third(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(fpn, "batch_maps", interrupt_third)
+    with pytest.raises(SystemExit, match="interrupted at iteration 2"):
+        _airint(second)
+    state = torch.load(tmp_path / "second.pt.resume", weights_only=False)
+    assert any(k.startswith("backbone.features.14.") for k in state["trainable"])  # the tuned blocks resume too
+    assert not any(k.startswith("backbone.features.13.") for k in state["trainable"])
+    monkeypatch.setattr(fpn, "batch_maps", real)
+    first.write_bytes(first.read_bytes() + b"\0")  # another starting model: not the run it continues
+    with pytest.raises(SystemExit, match="other settings .*init"):
+        _airint([*second, "--resume"])
+    first.write_bytes(first.read_bytes()[:-1])
+    assert _airint([*second, "--resume"]) == 0
+    model = load_checkpoint(out)
+    assert model.meta["resumed_at"] == 2 and model.tuned_from == 14
+
+
 def test_a_second_stage_refuses_a_foreign_start_and_an_imagenet_part_on_tuned_blocks(real_data, tmp_path):
     out = tmp_path / "second.pt"
     single = tmp_path / "single.pt"

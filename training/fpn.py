@@ -35,8 +35,8 @@ from torchvision.models.detection.image_list import ImageList
 
 from shared.detection.data import ProgressBar, transformed_sample
 from shared.detection.model import (FPN_TAPS, CosineBoxPredictor, DetectorConfig, FPNBackbone, build_detector,
-                                    imagenet_features,
-                                    keep_imagenet, last_layer, load_checkpoint, read_bgr, stored_key)
+                                    imagenet_features, keep_imagenet, last_layer, load_checkpoint, read_bgr,
+                                    stored_key)
 from training.loop import lr_schedule, take_step
 
 #: Key of a tuning run's cached map: the input of the first tuned block.
@@ -159,7 +159,10 @@ def pyramid_from(init, base: list[str], novel_capacity: int):
     model = build_detector(base, novel_capacity, cfg, backbone_weights=init.backbone.features,
                            imagenet=imagenet_features(init))
     state = {k: v for k, v in init.state_dict().items() if not k.startswith("roi_heads.box_predictor.")}
-    model.load_state_dict(state, strict=False)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.startswith("roi_heads.box_predictor.")]
+    if missing or unexpected:  # a crop or semantic part has no parameters, so only the last layer differs
+        raise SystemExit(f"--init: the model does not fit a plain pyramid (missing {missing[:3]}, unexpected {unexpected[:3]})")
     pred: CosineBoxPredictor = last_layer(model)
     used = 1 + len(base)  # background and the base classes, in the same slots
     with torch.no_grad():
@@ -192,7 +195,7 @@ def train_fpn(args, base: list[str], dataset: str, train_imgs, log_file=None):
             raise SystemExit(f"--tune-from must be in 1..{max(FPN_TAPS)} (the blocks the pyramid reads)")
         if not getattr(model, "_imagenet", None):
             keep_imagenet(model)  # while the blocks are still ImageNet's
-        model.tuned_from = min(tune, model.tuned_from or tune)
+        model.tuned_from = min(tune, getattr(model, "tuned_from", 0) or tune)  # an --init tuned before keeps its blocks
     trains = [model.backbone.fpn, model.rpn, model.roi_heads] + [features[i] for i in range(tune or len(features),
                                                                                            max(FPN_TAPS) + 1)]
     for p in model.parameters():
