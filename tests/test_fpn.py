@@ -2,6 +2,7 @@
 (``airint train-base --neck fpn``: cached frozen maps, resumable)."""
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 
@@ -154,6 +155,26 @@ def _airint(argv):
     return main([str(a) for a in argv])
 
 
+@contextlib.contextmanager
+def _interrupted_at_the_third_batch(monkeypatch):
+    """Within: base training's third batch raises KeyboardInterrupt (Ctrl-C), as a user's interruption would."""
+    import training.fpn as fpn
+
+    real, calls = fpn.batch_maps, []
+
+    def interrupt_third(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(fpn, "batch_maps", interrupt_third)
+    try:
+        yield
+    finally:
+        monkeypatch.setattr(fpn, "batch_maps", real)
+
+
 def test_train_base_fpn_writes_a_checkpoint_and_card(real_data, tmp_path):
     out = tmp_path / "fpn.pt"
     assert _airint([*SMALL, "--scales", "112", "128", "--semantic", "2", "--crop", "48", "--crop-top", "7",
@@ -172,25 +193,12 @@ def test_train_base_fpn_writes_a_checkpoint_and_card(real_data, tmp_path):
 
 
 def test_an_interrupted_fpn_run_resumes_where_it_stopped(real_data, tmp_path, monkeypatch):
-    import training.fpn as fpn
-
     out = tmp_path / "fpn.pt"
-    real = fpn.batch_maps
-    calls = []
-
-    def interrupt_third(*args):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(*args)
-
-    monkeypatch.setattr(fpn, "batch_maps", interrupt_third)
-    with pytest.raises(SystemExit, match="interrupted at iteration 2"):
+    with _interrupted_at_the_third_batch(monkeypatch), pytest.raises(SystemExit, match="interrupted at iteration 2"):
         _airint([*SMALL, "--no-eval", "--out", out])
     resume = tmp_path / "fpn.pt.resume"
     assert resume.exists() and not out.exists()
     assert torch.load(resume, weights_only=False)["iteration"] == 2
-    monkeypatch.setattr(fpn, "batch_maps", real)
     with pytest.raises(SystemExit, match="other settings .*lr"):
         _airint([*SMALL, "--no-eval", "--lr", "0.002", "--resume", "--out", out])
     assert _airint([*SMALL, "--no-eval", "--resume", "--out", out]) == 0
@@ -253,27 +261,15 @@ def test_a_second_stage_tunes_the_pyramids_blocks_and_the_crops_keep_imagenets(r
 
 
 def test_an_interrupted_second_stage_resumes_with_its_tuned_blocks(real_data, tmp_path, monkeypatch):
-    import training.fpn as fpn
-
     first, out = tmp_path / "first.pt", tmp_path / "second.pt"
     assert _airint([*SMALL, "--no-eval", "--semantic", "0", "--out", first]) == 0
     second = [*SMALL, "--no-eval", "--semantic", "0", "--init", first, "--tune-from", "14", "--lr", "0.01",
               "--out", out]
-    real, calls = fpn.batch_maps, []
-
-    def interrupt_third(*args):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(*args)
-
-    monkeypatch.setattr(fpn, "batch_maps", interrupt_third)
-    with pytest.raises(SystemExit, match="interrupted at iteration 2"):
+    with _interrupted_at_the_third_batch(monkeypatch), pytest.raises(SystemExit, match="interrupted at iteration 2"):
         _airint(second)
     state = torch.load(tmp_path / "second.pt.resume", weights_only=False)
     assert any(k.startswith("backbone.features.14.") for k in state["trainable"])  # the tuned blocks resume too
     assert not any(k.startswith("backbone.features.13.") for k in state["trainable"])
-    monkeypatch.setattr(fpn, "batch_maps", real)
     first.write_bytes(first.read_bytes() + b"\0")  # another starting model: not the run it continues
     with pytest.raises(SystemExit, match="other settings .*init"):
         _airint([*second, "--resume"])
