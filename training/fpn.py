@@ -155,7 +155,8 @@ def pyramid_from(init, base: list[str], novel_capacity: int):
     old = last_layer(init)
     if old.class_names != list(base):
         raise SystemExit(f"--init has the base classes {old.class_names}, not {list(base)}")
-    cfg = replace(init.config, semantic=0, crop=0, crop_top=30, crop_context=0.1, crop_nms=1.0)
+    cfg = replace(init.config, **{k: DetectorConfig.LATER_FIELDS[k]  # the values of a model without that part
+                                  for k in ("semantic", "crop", "crop_top", "crop_context", "crop_nms")})
     model = build_detector(base, novel_capacity, cfg, backbone_weights=init.backbone.features,
                            imagenet=imagenet_features(init))
     state = {k: v for k, v in init.state_dict().items() if not k.startswith("roi_heads.box_predictor.")}
@@ -280,7 +281,7 @@ def train_fpn(args, base: list[str], dataset: str, train_imgs, log_file=None):
               "final_loss": ema, "resumed_at": start or None, "tune_from": tune}
     if getattr(args, "init", None):  # the first stage's record, so the card and checkpoint tell the whole recipe
         result["stage1"] = {k: v for k, v in getattr(model, "meta", {}).items() if k != "stage1"}
-        result["stage1"]["sha256"] = hashlib.sha256(Path(args.init).read_bytes()).hexdigest()
+        result["stage1"]["sha256"] = settings["init"]  # _settings hashed the starting file
     return model, result
 
 
