@@ -63,6 +63,10 @@ def train_base(p: argparse.ArgumentParser) -> None:
                         "\"Crops\"). 0 = off")
     p.add_argument("--crop-top", type=int, default=30, help="--crop: proposals a frame that are cropped (the RPN's best)")
     p.add_argument("--crop-context", type=float, default=0.1, help="--crop: context added on each side, a share of the box")
+    p.add_argument("--crop-guide", type=int, default=0, metavar="N",
+                   help="--crop: N of the --crop-top rows cropped are the proposals the taught classes score highest on the "
+                        "box head's part, instead of the RPN's next best (docs/detector.md, \"Crops where the taught class "
+                        "is\"); 0 = the RPN's best only")
     p.add_argument("--checkpoint-every", type=int, default=100,
                    help="--neck fpn: save the run's state every this many iterations (OUT.resume)")
     p.add_argument("--resume", action="store_true",

@@ -47,7 +47,7 @@ from shared.data.replay import MissionReplay
 from shared.detection.boxes import on_instance, truth_of
 from shared.detection.calibrate import photo_scores, threshold_at
 from shared.detection.data import load_split
-from shared.detection.model import detect, last_layer, load_checkpoint, set_test_proposals
+from shared.detection.model import detect, last_layer, load_checkpoint, robot_view, set_test_proposals
 from shared.paths import aquarium_dir, base_checkpoint
 from shared.wire.protocol import Annotation
 
@@ -162,7 +162,8 @@ def main(argv=None) -> int:
             alarms = np.array([best_anywhere(model, f, cls) for f in without])
             others = np.array([max(best_on_instance(model, f, cls) for f in fs)
                                for (seg, c), fs in moves.items() if c == cls and seg != segment])
-            calib = photo_scores(last_layer(model), calibration, [last_layer(model).slot_of(cls)])[:, 0].numpy()
+            calib = photo_scores(last_layer(model), calibration, [last_layer(model).slot_of(cls)],
+                                 robot_view(model))[:, 0].numpy()
             rows.append((cls, later, alarms, others, calib, segment))
             t = args.thresholds[0]
             print(f"probe: move {segment} ({cls}): {int((later >= t).sum())} of {len(later)} later frames hit at {t:g}, "

@@ -544,10 +544,94 @@ def test_spread_crops_crops_more_objects_with_the_same_proposals_and_base_detect
         spread_crops(crop, 0.0)
 
 
+def test_guided_crop_rows_are_the_rpn_s_first_then_what_the_taught_classes_score_highest():
+    from shared.detection.model import CosineBoxPredictor, crop_slots, guided_crop_rows
+
+    pred = CosineBoxPredictor(8, ["a"], novel_capacity=2, split=4)
+    head = torch.rand(10, 4) * 0.1
+    head[:, 3] = 1.0                      # every proposal looks like the base class ...
+    head[[5, 8], 0] = 3.0                 # ... but two look like the taught class
+    with torch.no_grad():
+        pred.cls_weight.zero_()
+        pred.cls_weight[0, 2] = 1.0       # background
+        pred.cls_weight[1, 3] = 1.0       # base class "a": zero on the ImageNet part
+    assert guided_crop_rows(pred, head, 3, 2).tolist() == [0, 1, 2]  # nothing taught: the RPN's first
+    pred.add_class("ray", torch.tensor([1.0, 0, 0, 0, 0.5, 0.5, 0, 0]))
+    assert crop_slots(pred).tolist() == [pred.slot_of("ray")]
+    assert guided_crop_rows(pred, head, 3, 2).tolist() == [0, 5, 8]
+    every = guided_crop_rows(pred, head, 3, 3)  # all guided: the two and the next best, none by the RPN's order
+    assert len(every) == 3 and {5, 8} <= set(every.tolist())
+    assert guided_crop_rows(pred, head, 3, 0).tolist() == [0, 1, 2]
+    assert guided_crop_rows(pred, head[:2], 3, 2).tolist() == [0, 1]  # fewer proposals than crops: all
+    x = torch.cat([head, torch.zeros(10, 4)], 1)  # head_part_logits is forward on a zero ImageNet part
+    assert torch.allclose(pred.head_part_logits(head), pred(x)[0], atol=1e-5)
+
+
+def test_a_guided_model_crops_where_the_taught_class_is_and_every_cache_sees_what_the_robot_does(tmp_path):
+    import cv2
+
+    from shared.detection.calibrate import Calibration, detector_rows, photo_scores
+    from shared.detection.data import LabelledImage, build_eval_cache, predict_from_cache
+    from shared.detection.fewshot import cache_image, frozen_forward, imprint
+    from shared.detection.model import PendingCrops, guide_crops, guided_crop_rows, robot_view, sync_crop_need
+
+    _, crop = _crop_model(top=4)
+    guided = guide_crops(crop, 3)
+    assert guided.config.crop_guide == 3 and model_id(guided) != model_id(crop)
+    assert "crop_guide" not in crop.config.to_dict()  # models from before keep their id
+    img = _photo()
+    before, after = detect(crop, img, 0.0), detect(guided, img, 0.0)  # base rows do not read the crops
+    assert [(d.label, round(d.score, 5)) for d in before] == [(d.label, round(d.score, 5)) for d in after]
+    assert robot_view(crop) is None and robot_view(guided) is not None
+    c = cache_image(guided, img, np.array([[40, 30, 110, 80]], np.float32), ["ray"])
+    rep = FPN.representation_size
+    sem = c.features[:, rep:].float().norm(dim=1)
+    assert (sem[:4] > 0).all() and (sem[4:-1] == 0).all()  # a training image: the RPN's best 4 and its box
+    pred = last_layer(guided)
+    imprint(pred, "ray", c.gt_features("ray"), c.background_features())
+    assert sync_crop_need(guided)
+    # the robot: the pool's crops wait for the box head, then go where guided_crop_rows says
+    fm, il, props, _ = frozen_forward(guided, img)
+    pool, head = guided.roi_heads.box_roi_pool, guided.roi_heads.box_head
+    pooled, pending = pool(fm, [props], il.image_sizes)
+    assert isinstance(pending, PendingCrops)
+    with torch.inference_mode():
+        part = torch.nn.functional.relu(head.fc7(torch.nn.functional.relu(head.fc6(pooled.flatten(1)))))
+        rows = guided_crop_rows(pred, part, 4, 3)
+        sem = pending(part)
+    assert len(props) > 4 and rows[0] == 0 and len(rows) == 4
+    assert set(torch.where(sem.norm(dim=1) > 0)[0].tolist()) == set(rows.tolist())
+    # the eval cache crops every row and predict_from_cache keeps the robot's: the same detections
+    path = tmp_path / "p.png"
+    cv2.imwrite(str(path), img)
+    im = LabelledImage(path, 160, 120, np.zeros((0, 4), np.float32), [])
+    det = predict_from_cache(guided, build_eval_cache(guided, [im], progress=False))[0]
+    with torch.inference_mode():
+        full = guided([torch.from_numpy(img[:, :, ::-1].copy()).permute(2, 0, 1).float() / 255])[0]
+    assert (full["labels"] == pred.slot_of("ray")).any()
+    assert torch.allclose(det["boxes"], full["boxes"], atol=1e-3) and torch.allclose(det["scores"], full["scores"], atol=1e-4)
+    # the calibration photos too: their best score of the class is the robot's
+    rows_all = detector_rows(guided, img)
+    assert (rows_all[:, rep:].float().norm(dim=1) > 0).all()
+    best = float(full["scores"][full["labels"] == pred.slot_of("ray")].max())
+    assert float(photo_scores(pred, [rows_all], [pred.slot_of("ray")], robot_view(guided))[0, 0]) == pytest.approx(best, abs=1e-3)
+    cal = Calibration(false_alarms=0.0, floor=0.0, min_images=1, view=robot_view(guided))
+    cal.add(rows_all)
+    assert cal.thresholds(pred, ["ray"])["ray"] == pytest.approx(min(1.0, best + 1e-4), abs=1e-3)
+    again = load_checkpoint(save_checkpoint(guided, tmp_path / "g.pt"), backbone_weights=None)
+    assert again.config == guided.config and again.roi_heads.box_roi_pool.guide == 3
+    with pytest.raises(ValueError, match="reads crops"):
+        guide_crops(_crop_model()[0], 2)
+    with pytest.raises(ValueError, match="0..crop_top"):
+        guide_crops(crop, 5)
+
+
 @pytest.mark.parametrize("change, message", [
     (dict(crop=64, crop_nms=0.0), "crop needs"), (dict(crop=64, crop_nms=1.5), "crop needs"),
     (dict(crop=16), "crop needs"), (dict(crop=300), "crop needs"), (dict(crop=64, crop_top=0), "crop needs"),
     (dict(crop=64, crop_context=2.0), "crop needs"), (dict(crop=64, semantic=0), "crop needs"),
+    (dict(crop=64, crop_top=4, crop_guide=5), "crop needs"), (dict(crop=64, crop_guide=-1), "crop needs"),
+    (dict(crop_guide=2), "needs a crop model"),
 ])
 def test_bad_crop_configs_are_refused(change, message):
     with pytest.raises(ValueError, match=message):

@@ -27,7 +27,7 @@ import torch
 
 from shared.detection.data import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
                             predict_from_cache, transformed_input)
-from shared.detection.model import (MAX_CROP, MAX_SEMANTIC, MIN_CROP, DetectorConfig, add_crop, add_semantic, build_detector, last_layer, load_checkpoint, model_id, read_bgr,
+from shared.detection.model import (MAX_CROP, MAX_SEMANTIC, MIN_CROP, DetectorConfig, add_crop, add_semantic, build_detector, guide_crops, last_layer, load_checkpoint, model_id, read_bgr,
                              run_blocks, save_checkpoint, set_pca_reduction, stored_key)
 from shared.paths import aquarium_dir
 from training.loop import lr_schedule, take_step
@@ -113,9 +113,12 @@ def train(args) -> dict:
     if not 0 <= args.semantic <= MAX_SEMANTIC:  # refused now, not after the training it would follow
         raise SystemExit(f"--semantic must be 0 (off) or a RoIAlign size 1..{MAX_SEMANTIC}, got {args.semantic}")
     if args.crop and not (args.semantic and MIN_CROP <= args.crop <= MAX_CROP and args.crop_top >= 1
-                          and 0 <= args.crop_context <= 1):
-        raise SystemExit(f"--crop needs --semantic, a size {MIN_CROP}..{MAX_CROP}, --crop-top >= 1 and --crop-context "
-                         f"in [0, 1] (got --crop {args.crop} --crop-top {args.crop_top} --crop-context {args.crop_context})")
+                          and 0 <= args.crop_context <= 1 and 0 <= args.crop_guide <= args.crop_top):
+        raise SystemExit(f"--crop needs --semantic, a size {MIN_CROP}..{MAX_CROP}, --crop-top >= 1, --crop-context "
+                         f"in [0, 1] and --crop-guide in 0..--crop-top (got --crop {args.crop} --crop-top {args.crop_top} "
+                         f"--crop-context {args.crop_context} --crop-guide {args.crop_guide})")
+    if args.crop_guide and not args.crop:
+        raise SystemExit("--crop-guide needs --crop")
     if args.neck == "fpn":
         if args.reduce != "pca" or args.joint:
             raise SystemExit("--neck fpn has no 1x1 reduction: no --reduce or --joint")
@@ -135,6 +138,9 @@ def train(args) -> dict:
         if args.crop:  # where that feature comes from: crops of the input (no parameters either)
             model = add_crop(model, args.crop, args.crop_top, args.crop_context)
             result.update(crop=args.crop, crop_top=args.crop_top, crop_context=args.crop_context)
+            if args.crop_guide:
+                model = guide_crops(model, args.crop_guide)
+                result["crop_guide"] = args.crop_guide
         result.update(_run_facts(args, base, dataset, train_imgs, all_names))
         return finish(model, result, args, dataset, base, log_file)
     if args.resume or args.scales or args.semantic or args.crop:
@@ -280,6 +286,7 @@ def stage_command(r: dict) -> str:
                 f"--optimizer {r['optimizer']} --lr {r['lr']} --schedule {r['schedule']}{drop}"
                 f"{' --semantic %d' % r['semantic'] if r.get('semantic') else ''}"
                 f"{' --crop %d --crop-top %d --crop-context %g' % (r['crop'], r['crop_top'], r['crop_context']) if r.get('crop') else ''}"
+                f"{' --crop-guide %d' % r['crop_guide'] if r.get('crop_guide') else ''}"
                 f" --threads {r['threads']}")
     if r.get("tune_from"):
         return (f"airint train-base --init STAGE1.pt --tune-from {r['tune_from']} --schedule {r['schedule']} "
@@ -324,7 +331,20 @@ def semantic_text(r: dict) -> str:
                f"{r['crop_context']:g}`): each of the RPN's\nbest {r['crop_top']} proposals of a frame, grown by "
                f"{100 * r['crop_context']:.0f} % on each side, is cut out of the input, resized to {r['crop']}x{r['crop']} px "
                f"and embedded by all of\nImageNet MobileNetV2 (average-pooled); the other proposals get zeros there. The "
-               f"robot crops only while\na taught class reads the part." if r.get("crop") else ""))
+               f"robot crops only while\na taught class reads the part." if r.get("crop") else "")
+            + (f"\nWhich proposals are cropped follows the taught classes (`--crop-guide {r['crop_guide']}`): "
+               + ("all of them are" if r["crop_guide"] >= r["crop_top"] else f"{r['crop_guide']} of the {r['crop_top']} are")
+               + " the ones\nthe taught classes score highest on the box head's part alone"
+               + ("" if r["crop_guide"] >= r["crop_top"] else ", the rest the RPN's best") + "."
+               if r.get("crop_guide") else ""))
+
+
+def converted_text(r: dict) -> str:
+    """A file converted after training (new config, the same weights: ``bench/crop_guide/convert.py``)."""
+    if not r.get("converted_from"):
+        return ""
+    return (f"\nThis file is the trained one (model id `{r['converted_from']}`) with `--crop-guide {r['crop_guide']}` "
+            f"added afterwards\n(`bench/crop_guide/convert.py`: the same weights; the crops change, the base detections do not).")
 
 
 def two_stages(s1: dict, r: dict, first: str, second: str, target: str) -> tuple[str, str]:
@@ -415,7 +435,7 @@ Stored in fp16; loaded as fp32 by `shared.detection.model.load_checkpoint`.
 - **Model id** (hash of everything frozen): `{r['model_id']}`
 - **File**: {r['bytes']} bytes, sha256 `{r['sha256']}`
 
-Reproduce: {reproduce}.
+Reproduce: {reproduce}.{converted_text(r)}
 """
     card.parent.mkdir(parents=True, exist_ok=True)
     card.write_text(text)

@@ -156,7 +156,8 @@ def pyramid_from(init, base: list[str], novel_capacity: int):
     if old.class_names != list(base):
         raise SystemExit(f"--init has the base classes {old.class_names}, not {list(base)}")
     cfg = replace(init.config, **{k: DetectorConfig.LATER_FIELDS[k]  # the values of a model without that part
-                                  for k in ("semantic", "crop", "crop_top", "crop_context", "crop_nms")})
+                                  for k in ("semantic", "crop", "crop_top", "crop_context", "crop_nms",
+                                            "crop_guide")})
     model = build_detector(base, novel_capacity, cfg, backbone_weights=init.backbone.features,
                            imagenet=imagenet_features(init))
     state = {k: v for k, v in init.state_dict().items() if not k.startswith("roi_heads.box_predictor.")}

@@ -30,7 +30,7 @@ from shared.wire.bus import Mailbox, RateMeter, declare_publisher, open_session,
 from shared.config import ConfigError
 from shared.detection.data import load_split
 from shared.detection.calibrate import Calibration, detector_rows
-from shared.detection.model import last_layer, load_checkpoint, model_id, read_bgr
+from shared.detection.model import last_layer, load_checkpoint, model_id, read_bgr, robot_view
 from shared.detection.fewshot import FineTuner, WeightedMixtureSampler, cache_image, imprint, k_shot_images
 from shared.detection.headsync import head_message
 from shared.paths import aquarium_dir, base_checkpoint
@@ -75,7 +75,8 @@ class TrainerCore:
         self.base_pending: list[tuple] = []  # (key, image, box indices) still to cache: queue_base_images
         self.pool_paths: set[str] = set()     # the pool's base images (never calibration photos)
         try:
-            self.calibration = Calibration(calibration_false_alarms, calibration_floor, calibration_min_images)
+            self.calibration = Calibration(calibration_false_alarms, calibration_floor, calibration_min_images,
+                                           view=robot_view(model))
         except ValueError as e:
             raise ConfigError(f"trainer.calibration_*: {e}") from None
         self.calibration_pending: list = []   # base photos still to score for it: queue_calibration_images

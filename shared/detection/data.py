@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torchvision.models.detection.image_list import ImageList
 
-from shared.detection.model import (CropRoIPool, feature_maps, imagenet_rgb_tensor, last_layer, read_bgr,
-                                    robot_crop_rows)
+from shared.detection.model import (CropRoIPool, cached_crop_rows, feature_maps, imagenet_rgb_tensor, last_layer, read_bgr,
+                                    robot_view)
 from shared.data.datasets import load_dataset
 
 
@@ -169,8 +169,9 @@ def build_eval_cache(model, images: Sequence[LabelledImage], progress: bool = Tr
         fm = feature_maps(model, il.tensors)
         p, _ = model.rpn(il, fm)
         pool = model.roi_heads.box_roi_pool
-        rows = {"crop_rows": [robot_crop_rows(model, len(p[0]))]} if isinstance(pool, CropRoIPool) else {}
-        bf = model.roi_heads.box_head(pool(fm, p, il.image_sizes, **rows))  # a crop model's crops as on the robot
+        # a crop model's crops as on the robot (a guided one's at every row: predict_from_cache picks them)
+        rows = {"crop_rows": [cached_crop_rows(model, len(p[0]))]} if isinstance(pool, CropRoIPool) else {}
+        bf = model.roi_heads.box_head(pool(fm, p, il.image_sizes, **rows))
         props.append(p[0])
         feats.append(bf)
         sizes.append(hw)
@@ -187,9 +188,10 @@ def predict_from_cache(model, cache: EvalCache, predictor=None) -> list[dict]:
     """Detections (boxes in original pixels, labels = slots, scores) with ``predictor`` (default the model's)."""
     predictor = predictor or last_layer(model)
     rh = model.roi_heads
+    view = robot_view(model)  # a guided crop model: the rows the robot would crop with this predictor
     out = []
     for p, f, hw, size in zip(cache.proposals, cache.features, cache.orig_sizes, cache.sizes):
-        logits, deltas = predictor(f)
+        logits, deltas = predictor(view(predictor, f) if view else f)
         boxes, scores, labels = rh.postprocess_detections(logits, deltas, [p], [size])
         det = [{"boxes": boxes[0], "scores": scores[0], "labels": labels[0]}]
         det = model.transform.postprocess(det, [size], [hw])[0]

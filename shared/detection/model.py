@@ -94,11 +94,15 @@ class DetectorConfig:
     crop_nms: float = 1.0              # crop models: < 1 = the crop_top proposals cropped are the best that an
                                        # NMS at this IoU keeps (PyramidRPN; measured, not the default:
                                        # bench/crop_rows_spread/), 1 = the best
+    crop_guide: int = 0                # crop models: > 0 = that many of the crop_top rows cropped are the ones
+                                       # the taught classes score highest on the box head's part alone, the rest
+                                       # the RPN's best (guided_crop_rows; bench/crop_guide/)
 
     # Fields added after the first checkpoints, with the values that build the model those had: they
     # are left out of to_dict() (so of the model id) at those values, and older models keep their id.
     LATER_FIELDS: ClassVar[dict] = {"neck": "single", "fpn_channels": 128, "max_size": 0, "semantic": 0,
-                                    "crop": 0, "crop_top": 30, "crop_context": 0.1, "crop_nms": 1.0}
+                                    "crop": 0, "crop_top": 30, "crop_context": 0.1, "crop_nms": 1.0,
+                                    "crop_guide": 0}
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()
@@ -296,17 +300,24 @@ class CropRoIPool(nn.Module):
     are zero on this part, so they score exactly as without it. ``wanted = False`` (no row reads
     the part: :func:`sync_crop_need`) skips the crops and returns zeros, unless ``crop_rows`` names
     rows (the fine-tuning and eval caches always crop). No parameters.
+
+    ``guide`` > 0 (``DetectorConfig.crop_guide``): which rows are cropped depends on the box head's
+    output and the last layer, so the crops wait for them: the pool returns a :class:`PendingCrops`
+    that :class:`SemanticBoxHead` resolves (:func:`guided_crop_rows`).
     """
 
-    def __init__(self, levels: MultiScaleRoIAlign, features: nn.Sequential, size: int, top: int, context: float):
+    def __init__(self, levels: MultiScaleRoIAlign, features: nn.Sequential, size: int, top: int, context: float,
+                 guide: int = 0):
         super().__init__()
         self.levels, self.size, self.top, self.context = levels, int(size), int(top), float(context)
+        self.guide = int(guide)
         self.wanted = True
         self._features = [features]  # a plain list: the backbone owns these weights (no second state key)
+        self._heads: list = []       # [the model's RoIHeads]: a guided pool reads the current last layer
 
     def rows(self, n: int) -> torch.Tensor:
-        """The rows cropped among an image's ``n`` proposals: the first ``top`` (the RPN orders them:
-        best first, or spread by ``crop_nms``). Every cache that crops as the robot does asks here."""
+        """The first ``top`` of an image's ``n`` proposals (the RPN orders them: best first, or spread by
+        ``crop_nms``): the rows an unguided pool crops, and the ones every training image is cropped at."""
         return torch.arange(min(self.top, int(n)))
 
     def crop_boxes(self, boxes: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
@@ -328,23 +339,114 @@ class CropRoIPool(nn.Module):
         crops = roi_align(image, [self.crop_boxes(boxes.to(image.dtype), image_size)], self.size, 1.0, 2, True)
         return self._features[0](crops.contiguous(memory_format=torch.channels_last)).mean((2, 3))
 
-    def forward(self, features, proposals, image_sizes, crop_rows=None):
-        pooled = self.levels(features, proposals, image_sizes)
+    def crop_rows(self, features, proposals, image_sizes, rows: Sequence[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+        """The part for every RoI (dtype and device of ``like``): the embeddings of ``rows[b]`` of image
+        ``b``, zeros elsewhere."""
         dim = self._features[0][-1][0].out_channels
-        sem = pooled.new_zeros(sum(len(p) for p in proposals), dim)
-        if not self.wanted and crop_rows is None:  # rows named explicitly (the caches) are always cropped
-            return pooled, sem
+        sem = like.new_zeros(sum(len(p) for p in proposals), dim)
         image, start = features[IMAGE], 0
         for b, (boxes, size) in enumerate(zip(proposals, image_sizes)):
-            rows = self.rows(len(boxes)) if crop_rows is None else torch.as_tensor(crop_rows[b], dtype=torch.long)
-            if len(rows):
-                sem[start + rows] = self.embed(image[b:b + 1], boxes[rows], size).to(sem.dtype)
+            r = torch.as_tensor(rows[b], dtype=torch.long)
+            if len(r):
+                sem[start + r] = self.embed(image[b:b + 1], boxes[r], size).to(sem.dtype)
             start += len(boxes)
-        return pooled, sem
+        return sem
+
+    def forward(self, features, proposals, image_sizes, crop_rows=None):
+        pooled = self.levels(features, proposals, image_sizes)
+        if crop_rows is not None:  # rows named explicitly (the caches) are always cropped
+            return pooled, self.crop_rows(features, proposals, image_sizes, crop_rows, pooled)
+        if not self.wanted:
+            dim = self._features[0][-1][0].out_channels
+            return pooled, pooled.new_zeros(sum(len(p) for p in proposals), dim)
+        if self.guide and self._heads:
+            return pooled, PendingCrops(self, features, proposals, image_sizes, pooled)
+        return pooled, self.crop_rows(features, proposals, image_sizes, [self.rows(len(p)) for p in proposals], pooled)
+
+
+class PendingCrops:
+    """A guided :class:`CropRoIPool`'s crops of one batch, made once the box head's output is known."""
+
+    def __init__(self, pool: CropRoIPool, features, proposals, image_sizes, like: torch.Tensor):
+        self.pool, self.features, self.proposals, self.image_sizes, self.like = pool, features, proposals, image_sizes, like
+
+    def __call__(self, head_part: torch.Tensor) -> torch.Tensor:
+        pool, predictor = self.pool, self.pool._heads[0].box_predictor
+        rows, start = [], 0
+        for boxes in self.proposals:
+            rows.append(guided_crop_rows(predictor, head_part[start:start + len(boxes)], pool.top, pool.guide))
+            start += len(boxes)
+        return pool.crop_rows(self.features, self.proposals, self.image_sizes, rows, self.like)
+
+
+def crop_slots(predictor: "CosineBoxPredictor") -> torch.Tensor:
+    """The used slots whose rows read the ImageNet part: the taught classes (base and background rows are
+    zero there)."""
+    if not predictor.split:
+        return torch.zeros(0, dtype=torch.long)
+    reads = (predictor.cls_weight.detach()[:, predictor.split:] != 0).any(1) & predictor.active
+    return torch.where(reads)[0]
+
+
+@torch.no_grad()
+def guided_crop_rows(predictor: "CosineBoxPredictor", head_part: torch.Tensor, top: int, guide: int) -> torch.Tensor:
+    """Which of an image's proposals a guided crop model crops, from the box head's output ``head_part``
+    (P, split) of each: the RPN's first ``top - guide``, then the ``guide`` others that the taught classes
+    score highest on the box head's part alone (the softmax the detector takes, the best taught class).
+
+    The RPN ranks by base-class objectness, so its best proposals miss most objects of a new class
+    (bench/proposals_crop_rows/: 27 % of them); the taught rows' box-head part knows the class a little,
+    enough to say where its ImageNet part should be read (bench/crop_guide/). Without a taught class:
+    the RPN's first ``top``."""
+    n, top = len(head_part), int(top)
+    slots = crop_slots(predictor)
+    if not guide or not len(slots) or n <= top:
+        return torch.arange(min(top, n))
+    first = max(0, top - int(guide))
+    score = predictor.head_part_logits(head_part).softmax(1)[:, slots].amax(1)
+    score[:first] = float("-inf")
+    best = score.topk(min(top, n) - first).indices
+    return torch.cat([torch.arange(first), best.sort().values])
+
+
+def robot_view(model: FasterRCNN):
+    """For a guided crop model (``crop_guide``): ``view(predictor, rows) -> rows``, the last layer's input
+    of one photo cropped at every proposal (:func:`cached_crop_rows`) as the robot's detector would have
+    it with ``predictor``: the ImageNet part zeroed on the rows it would not crop. None otherwise (the
+    caches crop what the robot crops)."""
+    pool = model.roi_heads.box_roi_pool
+    if not (isinstance(pool, CropRoIPool) and pool.guide):
+        return None
+    top, guide = pool.top, pool.guide
+
+    def view(predictor: "CosineBoxPredictor", rows: torch.Tensor) -> torch.Tensor:
+        if not len(crop_slots(predictor)):  # no taught class: the robot crops nothing
+            out = rows.clone()
+            out[:, predictor.split:] = 0
+            return out
+        keep = torch.zeros(len(rows), dtype=torch.bool)
+        keep[guided_crop_rows(predictor, rows[:, :predictor.split], top, guide)] = True
+        out = rows.clone()
+        out[~keep, predictor.split:] = 0
+        return out
+
+    return view
+
+
+def cached_crop_rows(model: FasterRCNN, n: int) -> torch.Tensor:
+    """The rows a cache of what the robot's detector sees crops among an image's ``n`` proposals (the
+    eval and calibration caches): those the robot crops, or every row for a guided model, whose crops
+    depend on the last layer (:func:`robot_view` then picks them per head)."""
+    pool = model.roi_heads.box_roi_pool
+    if isinstance(pool, CropRoIPool) and pool.guide:
+        return torch.arange(int(n))
+    return robot_crop_rows(model, n)
 
 
 def robot_crop_rows(model: FasterRCNN, n: int) -> torch.Tensor:
-    """The rows of an image's ``n`` proposals that the robot's detector crops (none: not a crop model)."""
+    """The rows of an image's ``n`` proposals that the robot's detector crops (none: not a crop model); a
+    guided model's first ``crop_top``, what a training image is cropped at (its crops at the other rows
+    depend on a last layer that does not exist yet when the image is cached)."""
     pool = model.roi_heads.box_roi_pool
     return pool.rows(n) if isinstance(pool, CropRoIPool) else torch.arange(0)
 
@@ -367,7 +469,10 @@ class SemanticBoxHead(TwoMLPHead):
 
     def forward(self, x):
         pooled, sem = x
-        return torch.cat([super().forward(pooled), sem], 1)
+        head = super().forward(pooled)
+        if isinstance(sem, PendingCrops):  # a guided crop model: the crops follow from the head's output
+            sem = sem(head)
+        return torch.cat([head, sem], 1)
 
 
 def feature_maps(model: FasterRCNN, x: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -529,6 +634,12 @@ class CosineBoxPredictor(nn.Module):
         """Input width of the box regression (the box head's part of ``x``)."""
         return self.split or self.in_features
 
+    def head_part_logits(self, head_part: torch.Tensor) -> torch.Tensor:
+        """The logits of features whose ImageNet part is zero, from their box-head part (P, split) alone:
+        what ``forward`` gives such rows, without building them."""
+        cos = F.normalize(head_part.flatten(1).float(), dim=1) @ F.normalize(self.cls_weight, dim=1)[:, :self.split].t()
+        return (self.scale * cos).masked_fill(~self.active, UNUSED_LOGIT)
+
     def normalized(self, x: torch.Tensor) -> torch.Tensor:
         """What the cosine sees of ``x``: unit length, or each part unit length with ``split``."""
         x = x.flatten(1)
@@ -631,10 +742,13 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     if not 0 <= cfg.semantic <= MAX_SEMANTIC:
         raise ValueError(f"semantic must be 0 (off) or a RoIAlign size 1..{MAX_SEMANTIC}, got {cfg.semantic}")
     if cfg.crop and not (cfg.semantic and MIN_CROP <= cfg.crop <= MAX_CROP and cfg.crop_top >= 1
-                         and 0 <= cfg.crop_context <= 1 and 0 < cfg.crop_nms <= 1):
-        raise ValueError(f"crop needs semantic features, a crop size {MIN_CROP}..{MAX_CROP} px, crop_top >= 1 and "
-                         f"crop_context in [0, 1] (got crop {cfg.crop}, crop_top {cfg.crop_top}, "
-                         f"crop_context {cfg.crop_context}, crop_nms {cfg.crop_nms}, semantic {cfg.semantic})")
+                         and 0 <= cfg.crop_context <= 1 and 0 < cfg.crop_nms <= 1 and 0 <= cfg.crop_guide <= cfg.crop_top):
+        raise ValueError(f"crop needs semantic features, a crop size {MIN_CROP}..{MAX_CROP} px, crop_top >= 1, "
+                         f"crop_context in [0, 1] and crop_guide in 0..crop_top (got crop {cfg.crop}, crop_top {cfg.crop_top}, "
+                         f"crop_context {cfg.crop_context}, crop_nms {cfg.crop_nms}, crop_guide {cfg.crop_guide}, "
+                         f"semantic {cfg.semantic})")
+    if cfg.crop_guide and not cfg.crop:
+        raise ValueError(f"crop_guide {cfg.crop_guide} needs a crop model (crop > 0)")
     backbone = FPNBackbone(features, cfg.fpn_channels, semantic=bool(cfg.semantic), crop=bool(cfg.crop))
     anchors = AnchorGenerator(sizes=tuple((s,) for s in cfg.anchor_sizes),
                               aspect_ratios=(tuple(cfg.aspect_ratios),) * levels)
@@ -650,7 +764,8 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     if cfg.crop:  # FasterRCNN accepts only a MultiScaleRoIAlign as the pool, so it is wrapped afterwards
         model.rpn.spread_iou, model.rpn.spread_top = float(cfg.crop_nms), int(cfg.crop_top)
         model.roi_heads.box_roi_pool = CropRoIPool(roi_pool, imagenet if imagenet is not None else features,
-                                                   cfg.crop, cfg.crop_top, cfg.crop_context)
+                                                   cfg.crop, cfg.crop_top, cfg.crop_context, cfg.crop_guide)
+        model.roi_heads.box_roi_pool._heads = [model.roi_heads]
     elif cfg.semantic:
         model.roi_heads.box_roi_pool = SemanticRoIPool(roi_pool, cfg.semantic)
     if imagenet is not None and imagenet is not features:
@@ -765,6 +880,21 @@ def spread_crops(model: FasterRCNN, iou: float = 0.5) -> FasterRCNN:
     if not 0 < float(iou) <= 1:
         raise ValueError(f"the NMS IoU must be in (0, 1], got {iou!r}")
     return _rebuilt(model, replace(cfg, crop_nms=float(iou)))
+
+
+def guide_crops(model: FasterRCNN, guide: int) -> FasterRCNN:
+    """A crop model that crops, of its ``crop_top`` rows, the ``guide`` proposals its taught classes score
+    highest on the box head's part instead of the RPN's next best (``DetectorConfig.crop_guide``,
+    :func:`guided_crop_rows`). The same weights and last layer, so the same base detections and the same
+    crop count; the model id changes (a head tuned on the model before was calibrated on other crops)."""
+    from dataclasses import replace
+
+    cfg = model.config
+    if not cfg.crop:
+        raise ValueError("guide_crops needs a model that reads crops (add_crop)")
+    if not 0 <= int(guide) <= cfg.crop_top:
+        raise ValueError(f"the guided crops must be in 0..crop_top ({cfg.crop_top}), got {guide!r}")
+    return _rebuilt(model, replace(cfg, crop_guide=int(guide)))
 
 
 def last_layer(model: FasterRCNN) -> CosineBoxPredictor:
