@@ -319,6 +319,7 @@ def test_committed_default_model_is_the_tuned_semantic_crop_pyramid_its_card_des
     model = load_checkpoint(ckpt)
     assert model.config.neck == "fpn" and model.config.semantic == 1 and f"`{model_id(model)}`" in card
     assert (model.config.crop, model.config.crop_top) == (96, 30)  # the ImageNet part read from crops
+    assert model.config.crop_guide == 30 and "--crop-guide 30" in card  # ... where the taught classes look likeliest
     assert last_layer(model).class_names == ["fish", "jellyfish", "penguin", "shark"]
     assert model.tuned_from == 4 and "blocks 4-17 tuned" in card
     ap50 = float(re.search(r"mean \*\*\d+\.\d / (\d+\.\d)\*\*", card).group(1))
@@ -326,7 +327,7 @@ def test_committed_default_model_is_the_tuned_semantic_crop_pyramid_its_card_des
     stage1 = ckpt.with_name("aquarium-mnv2-fpn-stage1.pt")
     assert hashlib.sha256(stage1.read_bytes()).hexdigest()[:16] in card  # the card names the stage it started from
     first = load_checkpoint(stage1)
-    assert first.tuned_from == 0 and first.config == model.config
+    assert first.tuned_from == 0 and first.config == dataclasses.replace(model.config, crop_guide=0)  # stage 2 guides
     ap50 = float(re.search(r"mean \*\*\d+\.\d / (\d+\.\d)\*\*", stage1.with_suffix(".md").read_text()).group(1))
     assert ap50 >= 45.0  # the frozen-backbone probe's 45.3, within its rounding
 
