@@ -518,6 +518,15 @@ def test_spread_first_puts_the_best_that_an_nms_keeps_first_and_keeps_every_box(
         assert spread_first(boxes, scores, iou, top)[0] is boxes
 
 
+def _same_base_model(crop, converted, field: str) -> None:
+    """A crop model converted to crop other rows: a new model id (a field that models from before lack, so
+    they keep theirs) and, with no class taught, the same detections (base rows do not read the crops)."""
+    assert model_id(converted) != model_id(crop) and field not in crop.config.to_dict()
+    img = _photo()
+    before, after = detect(crop, img, 0.0), detect(converted, img, 0.0)
+    assert before and [(d.label, round(d.score, 5)) for d in before] == [(d.label, round(d.score, 5)) for d in after]
+
+
 def test_spread_crops_crops_more_objects_with_the_same_proposals_and_base_detections(tmp_path):
     from torchvision.ops import box_iou
 
@@ -526,8 +535,8 @@ def test_spread_crops_crops_more_objects_with_the_same_proposals_and_base_detect
 
     _, crop = _crop_model(top=8)
     spread = spread_crops(crop, 0.3)
-    assert spread.config.crop_nms == 0.3 and model_id(spread) != model_id(crop)
-    assert "crop_nms" not in crop.config.to_dict()  # models from before keep their id
+    assert spread.config.crop_nms == 0.3
+    _same_base_model(crop, spread, "crop_nms")
     img = _photo()
     _, _, p0, _ = frozen_forward(crop, img)
     _, _, p1, _ = frozen_forward(spread, img)
@@ -535,8 +544,6 @@ def test_spread_crops_crops_more_objects_with_the_same_proposals_and_base_detect
     assert sorted(map(tuple, p0.tolist())) == sorted(map(tuple, p1.tolist()))
     assert float(box_iou(p1[:8], p1[:8]).fill_diagonal_(0).max()) <= 0.3 + 1e-6
     assert float(box_iou(p0[:8], p0[:8]).fill_diagonal_(0).max()) > 0.3
-    before, after = detect(crop, img, 0.0), detect(spread, img, 0.0)  # base rows do not read the crops
-    assert [(d.label, round(d.score, 5)) for d in before] == [(d.label, round(d.score, 5)) for d in after]
     again = load_checkpoint(save_checkpoint(spread, tmp_path / "s.pt"), backbone_weights=None)
     assert again.config == spread.config and again.rpn.spread_iou == 0.3 and again.rpn.spread_top == 8
     with pytest.raises(ValueError, match="reads crops"):
@@ -578,11 +585,9 @@ def test_a_guided_model_crops_where_the_taught_class_is_and_every_cache_sees_wha
 
     _, crop = _crop_model(top=4)
     guided = guide_crops(crop, 3)
-    assert guided.config.crop_guide == 3 and model_id(guided) != model_id(crop)
-    assert "crop_guide" not in crop.config.to_dict()  # models from before keep their id
+    assert guided.config.crop_guide == 3
+    _same_base_model(crop, guided, "crop_guide")
     img = _photo()
-    before, after = detect(crop, img, 0.0), detect(guided, img, 0.0)  # base rows do not read the crops
-    assert [(d.label, round(d.score, 5)) for d in before] == [(d.label, round(d.score, 5)) for d in after]
     assert robot_view(crop) is None and robot_view(guided) is not None
     c = cache_image(guided, img, np.array([[40, 30, 110, 80]], np.float32), ["ray"])
     rep = FPN.representation_size

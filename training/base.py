@@ -27,7 +27,8 @@ import torch
 
 from shared.detection.data import (ProgressBar, build_eval_cache, coco_ap, dummy_image_list, load_split,
                             predict_from_cache, transformed_input)
-from shared.detection.model import (MAX_CROP, MAX_SEMANTIC, MIN_CROP, DetectorConfig, add_crop, add_semantic, build_detector, guide_crops, last_layer, load_checkpoint, model_id, read_bgr,
+from shared.detection.model import (MAX_CROP, MAX_SEMANTIC, MIN_CROP, DetectorConfig, add_crop, add_semantic,
+                             build_detector, guide_crops, last_layer, load_checkpoint, model_id, read_bgr,
                              run_blocks, save_checkpoint, set_pca_reduction, stored_key)
 from shared.paths import aquarium_dir
 from training.loop import lr_schedule, take_step

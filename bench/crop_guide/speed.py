@@ -1,34 +1,27 @@
-"""Frame time of the committed (guided) model and the same model unguided, in turns: folded, one thread, one
-taught class (so both crop 30 proposals a frame; the guided one also scores the box-head part to pick them).
+"""Frame rate of the committed (guided) model and the same model unguided, taking turns frame by frame
+(`make bench`'s own timer, ``benchmarks.detector.bench_fps``): folded, one thread, 320x320 camera frames of
+the 6 valid photos with stingrays, one class imprinted from a train photo's stingrays, so both crop 30
+proposals a frame (the guided one also scores the box-head part to pick them).
 
-Run from the repository root: ``.venv/bin/python bench/crop_guide/speed.py`` (output: ``speed.txt``).
+Run from the repository root: ``.venv/bin/python bench/crop_guide/speed.py > bench/crop_guide/speed.txt``.
 """
-import time
+import copy
 
-import numpy as np
 import torch
 
-from shared.detection.model import detect, fold_batchnorm, guide_crops, last_layer, load_checkpoint, sync_crop_need
+from benchmarks.detector import _images, _with_taught_class, bench_fps
+from shared.detection.model import fold_batchnorm, guide_crops, load_checkpoint
 
 torch.set_num_threads(1)
-rng = np.random.default_rng(0)
-frames = [(rng.random((320, 320, 3)) * 255).astype(np.uint8) for _ in range(10)]
+shots, photos = _images()
 guided = load_checkpoint("models/base/aquarium-mnv2-fpn.pt")
 models = {"guided": guided, "unguided": guide_crops(guided, 0)}
-taught = torch.randn(last_layer(guided).in_features, generator=torch.Generator().manual_seed(0))
+robots = []
 for m in models.values():
-    with torch.no_grad():  # a taught class, so the crops run as they do on the robot after a head
-        last_layer(m).add_class("taught", taught)
-    sync_crop_need(m)
-    fold_batchnorm(m)
-    detect(m, frames[0])  # warm-up
-times = {k: [] for k in models}
-for _ in range(3):
-    for name, m in models.items():
-        t0 = time.perf_counter()
-        for f in frames:
-            detect(m, f)
-        times[name].append((time.perf_counter() - t0) / len(frames))
-for name, ts in times.items():
-    print(f"{name}: {1 / np.median(ts):.2f} frames/s (median of 3 rounds of 10 frames; rounds {', '.join(f'{t * 1000:.0f}' for t in ts)} ms)")
-print(f"guided / unguided frame rate: {np.median(times['unguided']) / np.median(times['guided']):.3f}")
+    robot = copy.deepcopy(m)
+    fold_batchnorm(robot)
+    robots.append(_with_taught_class(robot, m, shots[0]))
+fps = bench_fps(robots, photos, n=120, size=(320, 320))
+for name, f in zip(models, fps):
+    print(f"{name}: {f:.2f} frames/s (median frame time of 120 frames, the two models in turns)")
+print(f"guided / unguided frame rate: {fps[0] / fps[1]:.3f}")

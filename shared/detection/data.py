@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torchvision.models.detection.image_list import ImageList
 
-from shared.detection.model import (CropRoIPool, cached_crop_rows, feature_maps, imagenet_rgb_tensor, last_layer, read_bgr,
-                                    robot_view)
+from shared.detection.model import (CropRoIPool, cached_crop_rows, feature_maps, imagenet_rgb_tensor, last_layer,
+                                    read_bgr, robot_view)
 from shared.data.datasets import load_dataset
 
 

@@ -339,7 +339,8 @@ class CropRoIPool(nn.Module):
         crops = roi_align(image, [self.crop_boxes(boxes.to(image.dtype), image_size)], self.size, 1.0, 2, True)
         return self._features[0](crops.contiguous(memory_format=torch.channels_last)).mean((2, 3))
 
-    def crop_rows(self, features, proposals, image_sizes, rows: Sequence[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+    def crop_rows(self, features, proposals, image_sizes, rows: Sequence[torch.Tensor],
+                  like: torch.Tensor) -> torch.Tensor:
         """The part for every RoI (dtype and device of ``like``): the embeddings of ``rows[b]`` of image
         ``b``, zeros elsewhere."""
         dim = self._features[0][-1][0].out_channels
@@ -368,7 +369,8 @@ class PendingCrops:
     """A guided :class:`CropRoIPool`'s crops of one batch, made once the box head's output is known."""
 
     def __init__(self, pool: CropRoIPool, features, proposals, image_sizes, like: torch.Tensor):
-        self.pool, self.features, self.proposals, self.image_sizes, self.like = pool, features, proposals, image_sizes, like
+        self.pool, self.features, self.proposals, self.image_sizes = pool, features, proposals, image_sizes
+        self.like = like
 
     def __call__(self, head_part: torch.Tensor) -> torch.Tensor:
         pool, predictor = self.pool, self.pool._heads[0].box_predictor
@@ -395,9 +397,9 @@ def guided_crop_rows(predictor: "CosineBoxPredictor", head_part: torch.Tensor, t
     score highest on the box head's part alone (the softmax the detector takes, the best taught class).
 
     The RPN ranks by base-class objectness, so its best proposals miss most objects of a new class
-    (bench/proposals_crop_rows/: 27 % of them); the taught rows' box-head part knows the class a little,
-    enough to say where its ImageNet part should be read (bench/crop_guide/). Without a taught class:
-    the RPN's first ``top``."""
+    (the tuned model's best 30 reach a third of them); the taught rows' box-head part knows the class
+    a little, enough to say where its ImageNet part should be read (bench/crop_guide/). Without a
+    taught class: the RPN's first ``top``."""
     n, top = len(head_part), int(top)
     slots = crop_slots(predictor)
     if not guide or not len(slots) or n <= top:
@@ -742,11 +744,12 @@ def _build_fpn_detector(class_names: Sequence[str], novel_capacity: int, cfg: De
     if not 0 <= cfg.semantic <= MAX_SEMANTIC:
         raise ValueError(f"semantic must be 0 (off) or a RoIAlign size 1..{MAX_SEMANTIC}, got {cfg.semantic}")
     if cfg.crop and not (cfg.semantic and MIN_CROP <= cfg.crop <= MAX_CROP and cfg.crop_top >= 1
-                         and 0 <= cfg.crop_context <= 1 and 0 < cfg.crop_nms <= 1 and 0 <= cfg.crop_guide <= cfg.crop_top):
+                         and 0 <= cfg.crop_context <= 1 and 0 < cfg.crop_nms <= 1
+                         and 0 <= cfg.crop_guide <= cfg.crop_top):
         raise ValueError(f"crop needs semantic features, a crop size {MIN_CROP}..{MAX_CROP} px, crop_top >= 1, "
-                         f"crop_context in [0, 1] and crop_guide in 0..crop_top (got crop {cfg.crop}, crop_top {cfg.crop_top}, "
-                         f"crop_context {cfg.crop_context}, crop_nms {cfg.crop_nms}, crop_guide {cfg.crop_guide}, "
-                         f"semantic {cfg.semantic})")
+                         f"crop_context in [0, 1] and crop_guide in 0..crop_top (got crop {cfg.crop}, "
+                         f"crop_top {cfg.crop_top}, crop_context {cfg.crop_context}, crop_nms {cfg.crop_nms}, "
+                         f"crop_guide {cfg.crop_guide}, semantic {cfg.semantic})")
     if cfg.crop_guide and not cfg.crop:
         raise ValueError(f"crop_guide {cfg.crop_guide} needs a crop model (crop > 0)")
     backbone = FPNBackbone(features, cfg.fpn_channels, semantic=bool(cfg.semantic), crop=bool(cfg.crop))
