@@ -24,7 +24,9 @@ ap = argparse.ArgumentParser()
 ap.add_argument("--rules", default="obj30,guided30,mix15,all")
 ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
 ap.add_argument("--shots", type=int, nargs="+", default=[1, 2, 3])
-ap.add_argument("--train-crops", default="robot", choices=["robot", "all"])
+ap.add_argument("--train-crops", default="robot", choices=["robot", "all", "guided"],
+                help="a training image's crops: the RPN's best 30 (what the trainer does), every proposal, or (a shot "
+                     "image) the 30 its own imprint guides to, cached a second time (charged)")
 ap.add_argument("--budget", type=float, default=0)
 ap.add_argument("--out", default="/tmp/exp/guided.json")
 ap.add_argument("--checkpoint", default="models/base/aquarium-mnv2-fpn.pt")
@@ -105,6 +107,31 @@ F.evaluate = guided_evaluate
 if a.train_crops == "all":
     FS.robot_crop_rows = lambda model, n: torch.arange(n)
 cache = F.ShotCache(model, train, clock="cpu")
+if a.train_crops == "guided":
+    from shared.detection.model import guided_crop_rows
+    plain_get = F.ShotCache.get
+
+    def guided_get(self, i, box_idx, kind):
+        key = (i, tuple(box_idx))
+        if kind != "novel" or key in self.memo:
+            return plain_get(self, i, box_idx, kind)
+        c, dt = plain_get(self, i, box_idx, kind)  # the RPN's best 30 and the boxes
+        t = time.thread_time()
+        pred = copy.deepcopy(last_layer(model))
+        for lab in sorted(set(c.gt_labels)):
+            FS.imprint(pred, lab, c.gt_features(lab), c.background_features())
+        n = len(c.proposals) - c.n_gt
+        rows = guided_crop_rows(pred, c.features[:n, :pred.split].float(), 30, 30)
+        saved = FS.robot_crop_rows
+        FS.robot_crop_rows = lambda model, m: rows
+        try:
+            del self.memo[key]
+            c2, dt2 = plain_get(self, i, box_idx, kind)
+        finally:
+            FS.robot_crop_rows = saved
+        self.memo[key] = (c2, dt + dt2 + (time.thread_time() - t - dt2))
+        return c2, self.memo[key][1]
+    F.ShotCache.get = guided_get
 args = SimpleNamespace(base_list=base, fixed="base", lr=0.01, regression="base-mean", imprint="centred", arrival=3.0,
                        batch=4, score_thresh=0.5, clock="cpu")
 out = []
