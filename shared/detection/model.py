@@ -374,9 +374,9 @@ class PendingCrops:
 
     def __call__(self, head_part: torch.Tensor) -> torch.Tensor:
         pool, predictor = self.pool, self.pool._heads[0].box_predictor
-        rows, start = [], 0
+        rows, start, slots = [], 0, crop_slots(predictor)
         for boxes in self.proposals:
-            rows.append(guided_crop_rows(predictor, head_part[start:start + len(boxes)], pool.top, pool.guide))
+            rows.append(guided_crop_rows(predictor, head_part[start:start + len(boxes)], pool.top, pool.guide, slots))
             start += len(boxes)
         return pool.crop_rows(self.features, self.proposals, self.image_sizes, rows, self.like)
 
@@ -391,7 +391,8 @@ def crop_slots(predictor: "CosineBoxPredictor") -> torch.Tensor:
 
 
 @torch.no_grad()
-def guided_crop_rows(predictor: "CosineBoxPredictor", head_part: torch.Tensor, top: int, guide: int) -> torch.Tensor:
+def guided_crop_rows(predictor: "CosineBoxPredictor", head_part: torch.Tensor, top: int, guide: int,
+                     slots: torch.Tensor | None = None) -> torch.Tensor:
     """Which of an image's proposals a guided crop model crops, from the box head's output ``head_part``
     (P, split) of each: the RPN's first ``top - guide``, then the ``guide`` others that the taught classes
     score highest on the box head's part alone (the softmax the detector takes, the best taught class).
@@ -399,15 +400,16 @@ def guided_crop_rows(predictor: "CosineBoxPredictor", head_part: torch.Tensor, t
     The RPN ranks by base-class objectness, so its best proposals miss most objects of a new class
     (the tuned model's best 30 reach a third of them); the taught rows' box-head part knows the class
     a little, enough to say where its ImageNet part should be read (bench/crop_guide/). Without a
-    taught class: the RPN's first ``top``."""
+    taught class: the RPN's first ``top``. ``slots``: :func:`crop_slots` of ``predictor`` where the caller
+    has them."""
     n, top = len(head_part), int(top)
-    slots = crop_slots(predictor)
+    slots = crop_slots(predictor) if slots is None else slots
     if not guide or not len(slots) or n <= top:
         return torch.arange(min(top, n))
     first = max(0, top - int(guide))
     score = predictor.head_part_logits(head_part).softmax(1)[:, slots].amax(1)
     score[:first] = float("-inf")
-    best = score.topk(min(top, n) - first).indices
+    best = score.topk(top - first).indices
     return torch.cat([torch.arange(first), best.sort().values])
 
 
@@ -422,12 +424,10 @@ def robot_view(model: FasterRCNN):
     top, guide = pool.top, pool.guide
 
     def view(predictor: "CosineBoxPredictor", rows: torch.Tensor) -> torch.Tensor:
-        if not len(crop_slots(predictor)):  # no taught class: the robot crops nothing
-            out = rows.clone()
-            out[:, predictor.split:] = 0
-            return out
         keep = torch.zeros(len(rows), dtype=torch.bool)
-        keep[guided_crop_rows(predictor, rows[:, :predictor.split], top, guide)] = True
+        slots = crop_slots(predictor)
+        if len(slots):  # no taught class: the robot crops nothing (sync_crop_need)
+            keep[guided_crop_rows(predictor, rows[:, :predictor.split], top, guide, slots)] = True
         out = rows.clone()
         out[~keep, predictor.split:] = 0
         return out
