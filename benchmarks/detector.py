@@ -32,12 +32,14 @@ from shared.paths import aquarium_dir, base_checkpoint
 CHECKPOINT = base_checkpoint()
 
 
-def _images(novel: str = "stingray"):
-    from shared.detection.data import load_split
+SHOT_PHOTOS, HELD_OUT_PHOTOS = 3, 6  # research/probe_bench_annotation.py replays these offline
 
-    train, _ = load_split(str(aquarium_dir()), ["train"], keep=[novel])
-    valid, _ = load_split(str(aquarium_dir()), ["valid"], keep=[novel])
-    return [im for im in train if novel in im.labels][:3], [im for im in valid if novel in im.labels][:6]
+
+def _images(novel: str = "stingray"):
+    from shared.detection.data import photos_of
+
+    return (photos_of(str(aquarium_dir()), "train", novel, SHOT_PHOTOS),
+            photos_of(str(aquarium_dir()), "valid", novel, HELD_OUT_PHOTOS))
 
 
 def _with_taught_class(robot_model, model, shot):

@@ -191,3 +191,36 @@ def test_crop_reembed_reports_every_kind_and_a_full_cascade_equals_all_proposals
         for c in ("penguin", "puffin"):
             assert 0 <= r["images"][c]["hit"] <= r["images"][c]["ceiling"] <= 1
     assert runs[("last_layer", 0, False)]["per_class_AP50"]["penguin"] > 0
+
+
+@pytest.mark.slow
+def test_bench_annotation_replays_the_bench_shots_and_its_hits_agree_with_the_threshold(capsys):
+    from benchmarks import detector
+    from benchmarks.detector import _images
+    from research import probe_bench_annotation
+
+    # the probe replays the bench's own photos
+    assert (probe_bench_annotation.SHOT_PHOTOS, probe_bench_annotation.HELD_OUT_PHOTOS) == (
+        detector.SHOT_PHOTOS, detector.HELD_OUT_PHOTOS)
+
+    assert probe_bench_annotation.main(probe_args("--calibration-images", 12, "--iterations", 0, 3,
+                                                  "--shots", 0, 1)) == 0
+    out = capsys.readouterr().out
+    assert re.match(r"stingray: 6 held-out photos \(make bench's\); base pool 8 images, 12 calibration photos "
+                    r"cached in \d+ s; 1 thread\(s\)\n", out), out
+    rows = table(out)
+    shots, _ = _images("stingray")
+    want = []
+    for s in (0, 1):
+        x1, y1, x2, y2 = shots[s].boxes[0].tolist()
+        box = f"{round(x2 - x1)}x{round(y2 - y1)} at ({round(x1)}, {round(y1)}) of {shots[s].width}x{shots[s].height}"
+        want += [(f"({s})", box, steps) for steps in ("0", "3")]
+    assert [(r["shot photo"][-3:], r["its box (px)"], r["steps"]) for r in rows] == want
+    for r in rows:
+        thresh, on_best = float(r["threshold"]), float(r["best on an instance"])
+        hit, held = (int(v) for v in r["held-out photos hit"].split(" / "))
+        assert 0.1 <= thresh <= 1.0 and held == 6 and 0 <= hit <= held
+        # a held-out photo is hit exactly when a box on an instance reaches the threshold (2 decimals shown)
+        assert (hit > 0) == (on_best >= thresh) or abs(on_best - thresh) <= 0.01, r
+        assert re.fullmatch(r"[a-z]+@0\.\d\d|[a-z]+@1\.00|nothing|-", r["it lies on"]), r
+        assert (r["it lies on"] == "-") == (float(r["best elsewhere"]) == 0.0), r

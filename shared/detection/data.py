@@ -93,6 +93,13 @@ def load_split(dataset: str, splits: Sequence[str] | None, keep: Iterable[str] |
     return out, names
 
 
+def photos_of(dataset: str, split: str, cls: str, n: int) -> list[LabelledImage]:
+    """The first ``n`` photos of ``split`` that show ``cls``, with its boxes only (make bench's shots and
+    held-out photos: benchmarks/detector.py)."""
+    images, _ = load_split(dataset, [split], keep=[cls])
+    return [im for im in images if cls in im.labels][:n]
+
+
 def image_with(img: LabelledImage, keep: Iterable[str]) -> LabelledImage:
     keep = set(keep)
     idx = [i for i, l in enumerate(img.labels) if l in keep]
