@@ -30,9 +30,7 @@ from shared.detection.boxes import on_instance, truth_of
 from shared.paths import aquarium_dir, base_checkpoint
 
 CHECKPOINT = base_checkpoint()
-
-
-SHOT_PHOTOS, HELD_OUT_PHOTOS = 3, 6  # research/probe_bench_annotation.py replays these offline
+SHOT_PHOTOS, HELD_OUT_PHOTOS = 3, 6  # the stingray photos annotated / watched (research/probe_bench_annotation.py)
 
 
 def _images(novel: str = "stingray"):
