@@ -115,6 +115,9 @@ def eval_fsod(p: argparse.ArgumentParser) -> None:
     p.add_argument("--regression", choices=["base-mean", "train"], default="base-mean",
                    help="AirInteraction and imprint: a new class's box regression stays the base classes' mean, or is "
                         "fine-tuned on its shots (the TFA baseline always fine-tunes it, as in the paper)")
+    p.add_argument("--mirror-shots", action=argparse.BooleanOptionalAction, default=True,
+                   help="each novel shot's boxes also embedded in the mirrored photo and averaged, as the trainer does "
+                        "(trainer.mirror_shots; results before 2026-12-24 were made without: --no-mirror-shots)")
     p.add_argument("--score-thresh", type=float, default=0.5,
                    help="the robot's score threshold (detector.score_thresh) for the images-hit / false-alarm columns")
     p.add_argument("--base-pool", type=int, default=0, metavar="N",

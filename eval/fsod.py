@@ -69,9 +69,10 @@ class Clock:
 class ShotCache:
     """Memoised frozen-part caches; the time each took is charged to the run that uses it."""
 
-    def __init__(self, model, images, clock: str = "wall"):
+    def __init__(self, model, images, clock: str = "wall", mirror_novel: bool = False):
         self.model, self.images, self.memo = model, images, {}
         self._read = time.thread_time if clock == "cpu" else time.perf_counter
+        self.mirror_novel = mirror_novel  # --mirror-shots: the novel shots' boxes averaged with their mirror's
 
     def get(self, i: int, box_idx: list[int], kind: str):
         key = (i, tuple(box_idx))
@@ -79,7 +80,8 @@ class ShotCache:
             im = self.images[i]
             t = self._read()
             c = cache_image(self.model, read_bgr(im.path), im.boxes[box_idx], [im.labels[j] for j in box_idx],
-                            key=f"{i}:{','.join(map(str, box_idx))}", kind=kind)
+                            key=f"{i}:{','.join(map(str, box_idx))}", kind=kind,
+                            mirror=self.mirror_novel and kind == "novel")
             self.memo[key] = (c, self._read() - t)
         c, dt = self.memo[key]
         c.kind = kind
@@ -273,8 +275,9 @@ def plot(summary: dict, path: str, shots) -> None:
 
 
 SETTINGS = ("model_id", "base", "novel", "budget_s", "checkpoints_s", "arrival_s", "lr", "batch", "imprint", "fixed",
-            "clock", "train_splits", "eval_splits", "eval_images", "score_thresh", "regression")
-SETTING_DEFAULTS = {"score_thresh": 0.5, "regression": "train"}  # settings older result files lack (and had)
+            "clock", "train_splits", "eval_splits", "eval_images", "score_thresh", "regression", "mirror_shots")
+SETTING_DEFAULTS = {"score_thresh": 0.5, "regression": "train",  # settings older result files lack (and had)
+                    "mirror_shots": False}
 
 
 def group_runs(records: list[dict]) -> dict:
@@ -374,7 +377,7 @@ def run(args) -> dict:
     settings = {"model_id": model_id(model), "base": base, "novel": novel, "budget_s": args.budget,
                 "checkpoints_s": checkpoints, "arrival_s": args.arrival, "lr": args.lr, "batch": args.batch,
                 "imprint": args.imprint, "fixed": args.fixed, "regression": args.regression, "clock": args.clock,
-                "score_thresh": args.score_thresh,
+                "score_thresh": args.score_thresh, "mirror_shots": bool(args.mirror_shots),
                 "train_splits": args.train_splits, "eval_splits": args.eval_splits, "eval_images": len(eval_imgs)}
     records: list[dict] = []
     if args.resume:
@@ -393,7 +396,7 @@ def run(args) -> dict:
     pool = f"-pool{args.base_pool}" if args.base_pool else ""  # another method: its runs merge with the rest
     methods = (["tfa"] if "tfa" in chosen else []) + ([f"air-r{r:g}{pool}" for r in args.ratio] if "air" in chosen else []) \
         + (["imprint"] if "imprint" in chosen else [])
-    cache = ShotCache(model, train_imgs, args.clock)
+    cache = ShotCache(model, train_imgs, args.clock, args.mirror_shots)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     done = {(r["seed"], r["shots"], r["method"]) for r in records}
     todo = [(sd, k, m) for sd in seeds for k in args.shots for m in methods if (sd, k, m) not in done]

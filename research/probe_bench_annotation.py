@@ -84,7 +84,8 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     core = TrainerCore(load_checkpoint(args.checkpoint), None, aquarium_dir(), t.ratio, t.lr, t.batch,
                        t.idle_after_iters, t.head_dtype, imprint=t.imprint, fixed=t.fixed, regression=t.regression,
-                       calibration_false_alarms=t.calibration_false_alarms, calibration_floor=t.calibration_floor)
+                       calibration_false_alarms=t.calibration_false_alarms, calibration_floor=t.calibration_floor,
+                       mirror_shots=t.mirror_shots)
     queue_base_pool(core, t)
     while core.cache_base_image():
         pass

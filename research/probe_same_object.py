@@ -84,6 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--novel", default="puffin,starfish,stingray")
     ap.add_argument("--iterations", type=int, default=2000, help="fine-tuning steps after the imprint (0 = imprint only)")
     ap.add_argument("--ratio", type=float, default=3.0, help="trainer.ratio")
+    ap.add_argument("--mirror-shots", action=argparse.BooleanOptionalAction, default=True,
+                    help="trainer.mirror_shots: the box also embedded in the mirrored frame (the trainer's default)")
     ap.add_argument("--base-shots", type=int, default=None,
                     help="the trainer's base pool, an N-shot set of each base class (default: trainer.base_shots)")
     ap.add_argument("--seed", type=int, default=0, help="replay seed")
@@ -148,7 +150,7 @@ def main(argv=None) -> int:
         tmp = Path(tmpdir)
         for (segment, cls), frames in probed:
             model.roi_heads.box_predictor = copy.deepcopy(base_layer)  # every object starts from the base model
-            core = TrainerCore(model, None, tmp, ratio=args.ratio)
+            core = TrainerCore(model, None, tmp, ratio=args.ratio, mirror_shots=args.mirror_shots)
             core.add_base_caches(pool)
             first = frames[0]
             cv2.imwrite(str(tmp / "scene.jpg"), first.image, [cv2.IMWRITE_JPEG_QUALITY, 85])

@@ -163,6 +163,7 @@ class TrainerSection:
     imprint: str
     fixed: str
     regression: str
+    mirror_shots: bool
     batch: int
     idle_after_iters: int
     head_period_s: float

@@ -475,6 +475,41 @@ def test_add_crop_keeps_the_base_detections_and_crops_only_the_best_proposals(tm
         add_crop(plain)
 
 
+def test_a_mirrored_shot_averages_each_box_with_the_same_box_in_the_mirrored_photo(tmp_path):
+    """cache_image(mirror=True) (trainer.mirror_shots): a box's row is the mean of its own and that of the
+    same box in the mirrored photo; every other row is the unmirrored cache's."""
+    import time
+
+    import cv2
+
+    from services.base.trainer import TrainerCore
+    from shared.detection.fewshot import cache_image, mirrored_boxes
+    from shared.wire.protocol import Annotation
+
+    assert mirrored_boxes(np.array([[10, 30, 60, 80], [0, 0, 160, 5]]), 160).tolist() == [[100, 30, 150, 80],
+                                                                                         [0, 0, 160, 5]]
+    _, crop = _crop_model(top=3)
+    img = _photo()
+    box = np.array([[10, 30, 60, 80]], np.float32)
+    plain = cache_image(crop, img, box, ["ray"])
+    mirrored = cache_image(crop, img, box, ["ray"], mirror=True)
+    other = cache_image(crop, np.ascontiguousarray(img[:, ::-1]), mirrored_boxes(box, 160), ["ray"])
+    assert mirrored.n_gt == 1 and torch.equal(mirrored.proposals, plain.proposals)
+    assert torch.equal(mirrored.features[:-1], plain.features[:-1]) and torch.equal(mirrored.matched, plain.matched)
+    assert torch.equal(mirrored.reg_targets, plain.reg_targets)
+    want = (plain.gt_features().float() + other.gt_features().float()) / 2
+    assert torch.allclose(mirrored.gt_features().float(), want, atol=1e-4)
+    none = np.zeros((0, 4), np.float32)  # no box: nothing to mirror
+    assert torch.equal(cache_image(crop, img, none, [], mirror=True).features, cache_image(crop, img, none, []).features)
+    # the trainer caches an annotation so with trainer.mirror_shots (lossless file: the same pixels)
+    cv2.imwrite(str(tmp_path / "s.png"), img)
+    core = TrainerCore(crop, None, tmp_path, mirror_shots=True)
+    ann = Annotation("m1", "r1", 1, "s.png", 160, 120, [{"box": box[0].tolist(), "label": "ray", "score": 1.0}],
+                     time.time())
+    assert core.on_annotation("k", ann.encode()) == ["ray"]
+    assert torch.equal(core.ft.pool["ann:m1"].features, mirrored.features)
+
+
 def test_a_taught_class_reads_the_crops_in_the_cache_the_eval_and_on_the_robot(tmp_path):
     """The fine-tuning cache crops the image's best proposals and its boxes; an imprinted class makes
     the detector embed crops again; the eval cache gives the full forward pass's detections."""

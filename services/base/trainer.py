@@ -47,7 +47,7 @@ class TrainerCore:
                  batch: int = 4, idle_after_iters: int = 10000, head_dtype: str = "float16", seed: int = 0,
                  imprint: str = "centred", fixed: str = "base", regression: str = "base-mean",
                  calibration_false_alarms: float = 0.05, calibration_floor: float = 0.1,
-                 calibration_min_images: int = 10):
+                 calibration_min_images: int = 10, mirror_shots: bool = True):
         if imprint not in ("centred", "plain"):
             raise ConfigError(f"trainer.imprint must be \"centred\" or \"plain\", got {imprint!r}")
         if fixed not in ("base", "none"):
@@ -63,6 +63,7 @@ class TrainerCore:
         self.reference = copy.deepcopy(self.predictor)
         self.image_root = Path(image_root)
         self.centred = imprint == "centred"
+        self.mirror_shots = bool(mirror_shots)  # trainer.mirror_shots (shared.detection.fewshot.cache_image)
         # background and base rows stay fixed (fixed = "base"): fine-tuning on a few K-shot base
         # images otherwise forgot the base classes (base AP 2.0 -> 0.4-0.8; docs/detector.md)
         frozen = [0] + [self.predictor.slot_of(c) for c in self.base_classes] if fixed == "base" else []
@@ -194,7 +195,7 @@ class TrainerCore:
         labels = [b["label"] for b in ann.boxes]
         import numpy as np
         cache = cache_image(self.model, img, np.asarray(boxes, np.float32).reshape(-1, 4), labels,
-                            key=f"ann:{ann.id}", kind="novel")
+                            key=f"ann:{ann.id}", kind="novel", mirror=self.mirror_shots)
         self.state = "imprinting"
         imprinted = []
         for lab in sorted(set(labels)):
@@ -302,7 +303,7 @@ def core_from_config(cfg) -> TrainerCore:
     core = TrainerCore(model, state, Path(image_root), t.ratio, t.lr, t.batch, t.idle_after_iters,
                        t.head_dtype, imprint=t.imprint, fixed=t.fixed,
                        regression=t.regression, calibration_false_alarms=t.calibration_false_alarms,
-                       calibration_floor=t.calibration_floor)
+                       calibration_floor=t.calibration_floor, mirror_shots=t.mirror_shots)
     queued = queue_base_pool(core, t)
     if queued or core.calibration_pending:
         log.info("base pool: %d images (%d-shot per base class), then %d calibration photos, cached while the "

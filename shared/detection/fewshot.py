@@ -93,16 +93,32 @@ def box_features(model, fm: dict, il: ImageList, boxes: torch.Tensor, crop_rows=
     return rh.box_head(rh.box_roi_pool(fm, [boxes], il.image_sizes))
 
 
+def mirrored_boxes(boxes: np.ndarray, width: int) -> np.ndarray:
+    """xyxy ``boxes`` of an image ``width`` px wide, where they lie in its left-right mirror."""
+    b = np.asarray(boxes, np.float32).reshape(-1, 4)
+    return np.stack([width - b[:, 2], b[:, 1], width - b[:, 0], b[:, 3]], 1)
+
+
 @torch.inference_mode()
 def cache_image(model, bgr: np.ndarray, boxes: np.ndarray, labels: Sequence[str], key: str = "",
-                kind: str = "novel", n_proposals: int | None = None) -> ImageCache:
-    """Run the frozen part once for a training image (boxes xyxy in the image's pixels)."""
+                kind: str = "novel", n_proposals: int | None = None, mirror: bool = False) -> ImageCache:
+    """Run the frozen part once for a training image (boxes xyxy in the image's pixels).
+
+    ``mirror``: each ground-truth box's features are the mean of its own and those of the same box in
+    the mirrored image (the frozen part run a second time), so an imprint and the positives of one
+    shot depend less on which way the object faces (the trainer's default, ``trainer.mirror_shots``;
+    docs/detector.md, "Shots and their mirror")."""
     n_proposals = n_proposals or model.config.rpn_post_nms_train
     fm, il, props, gt = frozen_forward(model, bgr, boxes, n_proposals)
     allp = torch.cat([props, gt])
     # a crop model: the proposals the robot would crop and every ground-truth box
     rows = torch.cat([robot_crop_rows(model, len(props)), len(props) + torch.arange(len(gt))])
     feats = box_features(model, fm, il, allp, rows)
+    if mirror and len(gt):
+        flipped = mirrored_boxes(boxes, bgr.shape[1])
+        fm_m, il_m, _, gt_m = frozen_forward(model, np.ascontiguousarray(bgr[:, ::-1]), flipped, 1)
+        gt_feats = box_features(model, fm_m, il_m, gt_m, torch.arange(len(gt_m)))
+        feats = torch.cat([feats[:len(props)], (feats[len(props):] + gt_feats) / 2])
     if len(gt):
         iou = box_iou(allp, gt)
         best, idx = iou.max(1)
