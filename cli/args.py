@@ -118,6 +118,10 @@ def eval_fsod(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mirror-shots", action=argparse.BooleanOptionalAction, default=True,
                    help="each novel shot's boxes also embedded in the mirrored photo and averaged, as the trainer does "
                         "(trainer.mirror_shots; results before 2026-12-24 were made without: --no-mirror-shots)")
+    p.add_argument("--imprint-blend", type=float, default=0.3, metavar="SHARE",
+                   help="AirInteraction: each taught row scored with this share of its ImageNet part from the imprint "
+                        "of its shots so far, as the trainer publishes it (trainer.imprint_blend; results before "
+                        "2026-12-24 evening were made without: 0)")
     p.add_argument("--score-thresh", type=float, default=0.5,
                    help="the robot's score threshold (detector.score_thresh) for the images-hit / false-alarm columns")
     p.add_argument("--base-pool", type=int, default=0, metavar="N",

@@ -7,7 +7,8 @@ every method fine-tunes with (against forgetting). Methods, each given the same 
 * ``tfa``: the whole balanced K-shot set from the start, uniform minibatches, novel weights random.
 * ``air-r{r}``: the novel shots arrive online (one every ``--arrival`` s, classes interleaved);
   the first box of a class imprints its weight at once; minibatches mix base and novel images
-  with novel images ``r`` times as often (weighted mixture).
+  with novel images ``r`` times as often (weighted mixture). Scored as the trainer publishes it: each
+  taught row with ``--imprint-blend`` of its ImageNet part from the imprint of its shots so far.
 * ``air-r{r}-pool{N}`` (``--base-pool N``): the same, its base images the trainer's standing pool
   (an N-shot set of each base class, ``trainer.base_shots``), cached before the clock starts as the
   trainer caches it before any annotation. More base images put more of the robot's background
@@ -34,7 +35,8 @@ import torch
 from shared.detection.boxes import on_instance, truth_of
 from shared.detection.data import ProgressBar, build_eval_cache, coco_ap, load_split, predict_from_cache
 from shared.detection.model import last_layer, load_checkpoint, model_id, read_bgr
-from shared.detection.fewshot import FineTuner, TFASampler, WeightedMixtureSampler, cache_image, imprint, k_shot_images
+from shared.detection.fewshot import (FineTuner, TFASampler, WeightedMixtureSampler, blend_imprint, cache_image,
+                                     class_imprints, imprint, k_shot_images)
 from shared.paths import aquarium_dir
 
 log = logging.getLogger("airint.eval_fsod")
@@ -186,14 +188,19 @@ def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, nov
         if clock.now() >= ck[0]:
             clock.pause()
             t = ck.pop(0)
-            # the last checkpoint is the budget
-            final = evaluate(model, ec, eval_imgs, pred, novel, args.score_thresh if not ck else None)
+            # the last checkpoint is the budget; AirInteraction's rows as the trainer publishes them
+            # (blending is not charged: the trainer blends a head's few rows as it encodes it)
+            scored = pred
+            if method != "tfa" and args.imprint_blend:
+                novel_caches = [c for c in ft.pool.values() if c.kind == "novel"]
+                scored = blend_imprint(pred, class_imprints(novel_caches, novel, pred, centred), args.imprint_blend)
+            final = evaluate(model, ec, eval_imgs, scored, novel, args.score_thresh if not ck else None)
             curve.append((t, final["AP"], final["AP50"]))
             clock.run()
             continue
         ft.step(sampler.sample(args.batch))
     clock.pause()
-    return {"curve": curve, "final": final, "base_after": evaluate(model, ec, eval_imgs, pred, args.base_list),
+    return {"curve": curve, "final": final, "base_after": evaluate(model, ec, eval_imgs, scored, args.base_list),
             "iterations": ft.iteration, "it_per_s": ft.iteration / max(clock.t, 1e-9),
             "base_images": sum(c.kind == "base" for c in ft.pool.values())}
 
@@ -275,9 +282,10 @@ def plot(summary: dict, path: str, shots) -> None:
 
 
 SETTINGS = ("model_id", "base", "novel", "budget_s", "checkpoints_s", "arrival_s", "lr", "batch", "imprint", "fixed",
-            "clock", "train_splits", "eval_splits", "eval_images", "score_thresh", "regression", "mirror_shots")
+            "clock", "train_splits", "eval_splits", "eval_images", "score_thresh", "regression", "mirror_shots",
+            "imprint_blend")
 SETTING_DEFAULTS = {"score_thresh": 0.5, "regression": "train",  # settings older result files lack (and had)
-                    "mirror_shots": False}
+                    "mirror_shots": False, "imprint_blend": 0.0}
 
 
 def group_runs(records: list[dict]) -> dict:
@@ -347,6 +355,8 @@ def run(args) -> dict:
         return merge(args)
     if args.clock == "cpu" and args.threads != 1:
         raise SystemExit("--clock cpu measures this thread only: use --threads 1 (or --clock wall)")
+    if not 0.0 <= args.imprint_blend <= 1.0:
+        raise SystemExit(f"--imprint-blend must be in [0, 1], got {args.imprint_blend}")
     if args.base_pool < 0:
         raise SystemExit(f"--base-pool must be >= 0 (0 = each run's own K-shot base set), got {args.base_pool}")
     torch.set_num_threads(max(1, args.threads))
@@ -378,6 +388,7 @@ def run(args) -> dict:
                 "checkpoints_s": checkpoints, "arrival_s": args.arrival, "lr": args.lr, "batch": args.batch,
                 "imprint": args.imprint, "fixed": args.fixed, "regression": args.regression, "clock": args.clock,
                 "score_thresh": args.score_thresh, "mirror_shots": bool(args.mirror_shots),
+                "imprint_blend": float(args.imprint_blend),
                 "train_splits": args.train_splits, "eval_splits": args.eval_splits, "eval_images": len(eval_imgs)}
     records: list[dict] = []
     if args.resume:

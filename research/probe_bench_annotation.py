@@ -25,7 +25,7 @@ import time
 
 import torch
 
-from services.base.trainer import TrainerCore, queue_base_pool
+from services.base.trainer import core_from_config
 from services.robot.detector import OnboardDetector
 from shared.config import load_config
 from shared.detection.boxes import iou, on_instance, truth_of
@@ -33,8 +33,8 @@ from shared.detection.data import load_split, photos_of
 from shared.detection.model import detect, load_checkpoint, read_bgr
 from shared.paths import aquarium_dir, base_checkpoint
 from shared.wire.protocol import Annotation
+from research.probe_same_object import LOWEST
 
-LOWEST = 0.05  # scores below this are never boxes (the model's box_score_thresh)
 SHOT_PHOTOS, HELD_OUT_PHOTOS = 3, 6  # as benchmarks/detector.py (tests/test_research.py holds them equal)
 
 
@@ -70,9 +70,8 @@ def main(argv=None) -> int:
     if any(not 0 <= s < SHOT_PHOTOS for s in args.shots) or any(n < 0 for n in args.iterations):
         raise SystemExit(f"--shots are 0..{SHOT_PHOTOS - 1} (the bench's shot photos); --iterations >= 0")
     cfg = load_config(env={})
-    t = cfg.trainer
     if args.calibration_images is not None:
-        t = cfg.override({("trainer", "calibration_images"): int(args.calibration_images)}).trainer
+        cfg.override({("trainer", "calibration_images"): int(args.calibration_images)})
     shots = photos_of(str(aquarium_dir()), "train", args.novel, SHOT_PHOTOS)
     held = photos_of(str(aquarium_dir()), "valid", args.novel, HELD_OUT_PHOTOS)
     if len(shots) < max(args.shots) + 1 or not held:
@@ -82,11 +81,7 @@ def main(argv=None) -> int:
     held_imgs = [(full[str(h.path)], read_bgr(h.path)) for h in held]
 
     start = time.perf_counter()
-    core = TrainerCore(load_checkpoint(args.checkpoint), None, aquarium_dir(), t.ratio, t.lr, t.batch,
-                       t.idle_after_iters, t.head_dtype, imprint=t.imprint, fixed=t.fixed, regression=t.regression,
-                       calibration_false_alarms=t.calibration_false_alarms, calibration_floor=t.calibration_floor,
-                       mirror_shots=t.mirror_shots)
-    queue_base_pool(core, t)
+    core = core_from_config(cfg, load_checkpoint(args.checkpoint), keep_state=False, image_root=aquarium_dir())
     while core.cache_base_image():
         pass
     print(f"{args.novel}: {len(held)} held-out photos (make bench's); base pool {len(core.ft.pool)} images, "

@@ -8,7 +8,7 @@ last layer and
 1. annotates one box of that class on the move's first frame through the real trainer
    (:class:`services.base.trainer.TrainerCore`: centred imprint, then ``--iterations`` steps of
    the weighted mixture with the trainer's base pool, ``--base-shots`` (default
-   ``trainer.base_shots``), ``--ratio`` r);
+   ``trainer.base_shots``), ``--ratio`` r), its head as the trainer publishes it (``--imprint-blend``);
 2. runs the robot's detector (:func:`shared.detection.model.detect`, threshold 0.5) on the move's other
    frames and on every 25th frame of the replay that shows no novel class.
 
@@ -86,6 +86,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ratio", type=float, default=3.0, help="trainer.ratio")
     ap.add_argument("--mirror-shots", action=argparse.BooleanOptionalAction, default=True,
                     help="trainer.mirror_shots: the box also embedded in the mirrored frame (the trainer's default)")
+    ap.add_argument("--imprint-blend", type=float, default=None, metavar="SHARE",
+                    help="trainer.imprint_blend: the head scored as the trainer publishes it (default: the config's)")
     ap.add_argument("--base-shots", type=int, default=None,
                     help="the trainer's base pool, an N-shot set of each base class (default: trainer.base_shots)")
     ap.add_argument("--seed", type=int, default=0, help="replay seed")
@@ -110,6 +112,7 @@ def main(argv=None) -> int:
     args.base_shots = tcfg.base_shots if args.base_shots is None else args.base_shots
     args.calibration_images = tcfg.calibration_images if args.calibration_images is None else args.calibration_images
     args.floor = tcfg.calibration_floor if args.floor is None else args.floor
+    args.imprint_blend = tcfg.imprint_blend if args.imprint_blend is None else args.imprint_blend
     if args.false_alarm_rates and args.calibration_images <= 0:
         ap.error("--false-alarm-rates needs calibration photos (--calibration-images > 0)")
     if args.iterations < 0 or args.base_shots < 0 or args.max_photos < 0 or args.max_moves < 0 or args.false_alarm_every < 1:
@@ -150,7 +153,8 @@ def main(argv=None) -> int:
         tmp = Path(tmpdir)
         for (segment, cls), frames in probed:
             model.roi_heads.box_predictor = copy.deepcopy(base_layer)  # every object starts from the base model
-            core = TrainerCore(model, None, tmp, ratio=args.ratio, mirror_shots=args.mirror_shots)
+            core = TrainerCore(model, None, tmp, ratio=args.ratio, mirror_shots=args.mirror_shots,
+                               imprint_blend=args.imprint_blend)
             core.add_base_caches(pool)
             first = frames[0]
             cv2.imwrite(str(tmp / "scene.jpg"), first.image, [cv2.IMWRITE_JPEG_QUALITY, 85])
@@ -160,6 +164,7 @@ def main(argv=None) -> int:
                                                    [{"box": box, "label": cls, "score": 1.0}], 0.0).encode())
             for _ in range(args.iterations):
                 core.ft.step(core.sampler.sample(core.batch))
+            model.roi_heads.box_predictor = core.head_predictor()  # the head as the robot gets it
             later = np.array([best_on_instance(model, f, cls) for f in frames[1:]])
             alarms = np.array([best_anywhere(model, f, cls) for f in without])
             others = np.array([max(best_on_instance(model, f, cls) for f in fs)

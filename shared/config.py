@@ -164,6 +164,7 @@ class TrainerSection:
     fixed: str
     regression: str
     mirror_shots: bool
+    imprint_blend: float
     batch: int
     idle_after_iters: int
     head_period_s: float

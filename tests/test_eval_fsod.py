@@ -141,3 +141,21 @@ def test_remove_class_frees_the_slot_for_a_new_weight():
     assert pred.add_class("b", torch.ones(16)) == 2 and pred.class_names == ["a", "b"]
     with pytest.raises(ValueError):
         pred.remove_class("zebra")
+
+
+def test_imprint_blend_is_a_setting_old_files_read_as_none(tmp_path):
+    """--imprint-blend (trainer.imprint_blend) changes what AirInteraction is scored with: results made with
+    another share are refused by --resume, a file from before the setting reads as 0, a share outside [0, 1] is refused."""
+    a = tmp_path / "a.json"
+    quick = ("--shots", 1, "--ratio", 3, "--methods", "air", "--budget", 5, "--checkpoints", 5, "--arrival", 0.1,
+             "--max-eval-images", 2, "--seeds", 1)
+    first = run(*quick, "--imprint-blend", 0, "--json", a)
+    assert first["imprint_blend"] == 0.0 and first["mirror_shots"] is True
+    with pytest.raises(SystemExit, match="imprint_blend"):
+        run(*quick, "--json", a, "--resume")  # the default, 0.3
+    older = json.loads(a.read_text())
+    del older["imprint_blend"]
+    a.write_text(json.dumps(older))
+    assert len(run(*quick, "--imprint-blend", 0, "--json", a, "--resume")["runs"]) == 1
+    with pytest.raises(SystemExit, match="--imprint-blend must be in"):
+        run(*quick, "--imprint-blend", 1.5)

@@ -510,6 +510,63 @@ def test_a_mirrored_shot_averages_each_box_with_the_same_box_in_the_mirrored_pho
     assert torch.equal(core.ft.pool["ann:m1"].features, mirrored.features)
 
 
+def test_a_published_head_gives_each_taught_row_a_share_of_its_imprint_in_the_imagenet_part(tmp_path):
+    """trainer.imprint_blend: the head the robots get has each taught row's ImageNet part blended with the
+    imprint of all the class's shots (its box-head part, the other rows and the box regression as fine-tuned);
+    the fine-tuning goes on from its own rows; 0 publishes them unchanged; a model without the part is not blended."""
+    import time
+
+    import cv2
+    import torch.nn.functional as F
+
+    from services.base.trainer import TrainerCore
+    from services.robot.detector import OnboardDetector
+    from shared.config import ConfigError
+    from shared.detection.fewshot import blend_imprint, class_imprints, imprint_weight
+    from shared.wire.protocol import Annotation
+
+    _, crop = _crop_model(top=3)
+    for i, seed in enumerate((0, 1)):
+        cv2.imwrite(str(tmp_path / f"s{i}.png"), _photo(seed=seed))
+    core = TrainerCore(copy.deepcopy(crop), None, tmp_path, idle_after_iters=20, imprint_blend=0.3)
+    for i, box in enumerate(([10, 30, 60, 80], [70, 20, 140, 90])):
+        ann = Annotation(f"b{i}", "r1", 1, f"s{i}.png", 160, 120, [{"box": box, "label": "ray", "score": 1.0}],
+                         time.time())
+        assert core.on_annotation("k", ann.encode()) is not None
+    assert core.train(30.0) == 20
+    pred, slot, sp = core.predictor, core.predictor.slot_of("ray"), core.predictor.split
+    with torch.no_grad():  # a row that fine-tuning turned away from its imprint (20 steps on this tiny model do not)
+        pred.cls_weight[slot, sp:] = torch.randn(pred.in_features - sp, generator=torch.Generator().manual_seed(0))
+    before = pred.cls_weight.detach().clone()
+    head = core.head_predictor()
+    assert torch.equal(pred.cls_weight, before)  # the fine-tuned rows stay the trainer's own
+    shots = [c for c in core.ft.pool.values() if c.kind == "novel"]
+    assert len(shots) == 2
+    w = imprint_weight(torch.cat([c.gt_features("ray") for c in shots]),
+                       torch.cat([c.background_features() for c in shots]), pred.normalized)
+    assert torch.allclose(class_imprints(shots, ["ray", "eel"], pred)["ray"], w) and "eel" not in class_imprints(shots, ["eel"], pred)
+    row = F.normalize(before[slot], dim=0)
+    want = torch.cat([row[:sp], 0.7 * row[sp:] + 0.3 * w[sp:]])
+    assert torch.allclose(F.normalize(head.cls_weight[slot].detach(), dim=0), F.normalize(want, dim=0), atol=1e-5)
+    assert F.cosine_similarity(head.cls_weight[slot, sp:], before[slot, sp:], dim=0) < 0.99  # it did change
+    others = [i for i in range(pred.num_slots) if i != slot]
+    assert torch.equal(head.cls_weight[others], before[others])
+    assert torch.equal(head.bbox_pred.weight, pred.bbox_pred.weight)
+    # the robots get that head, its threshold calibrated for it
+    robot = OnboardDetector(copy.deepcopy(crop), "r1", score_thresh=0.0)
+    assert robot.on_head("head", core.next_head())
+    got = last_layer(robot.model).cls_weight[last_layer(robot.model).slot_of("ray")].detach()
+    assert torch.allclose(F.normalize(got, dim=0), F.normalize(want, dim=0), atol=2e-3)
+    # 0: as fine-tuned; a model without an ImageNet part: nothing to blend
+    assert torch.equal(blend_imprint(pred, {"ray": w}, 0.0).cls_weight, pred.cls_weight)
+    plain = last_layer(build_detector(["a"], 1, FPN, backbone_weights=None))
+    assert torch.equal(blend_imprint(plain, {"a": torch.ones(plain.in_features)}, 0.5).cls_weight, plain.cls_weight)
+    with pytest.raises(ValueError, match="share"):
+        blend_imprint(pred, {"ray": w}, 1.5)
+    with pytest.raises(ConfigError, match="imprint_blend"):
+        TrainerCore(copy.deepcopy(crop), None, tmp_path, imprint_blend=-0.1)
+
+
 def test_a_taught_class_reads_the_crops_in_the_cache_the_eval_and_on_the_robot(tmp_path):
     """The fine-tuning cache crops the image's best proposals and its boxes; an imprinted class makes
     the detector embed crops again; the eval cache gives the full forward pass's detections."""

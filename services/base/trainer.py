@@ -10,6 +10,8 @@ class, ``trainer.base_shots``, cached one image a pass once the trainer runs) an
 ``trainer.calibration_images`` base photos outside the pool (cached after it, one a pass): where at most
 ``calibration_false_alarms`` of them get a box of the class (shared.detection.calibrate); a head also goes
 out when that calibration is cached, so the thresholds reach the robots though fine-tuning may have stopped.
+A published taught row takes ``trainer.imprint_blend`` of its ImageNet part from the imprint of all its shots
+(:meth:`TrainerCore.head_predictor`); the fine-tuning goes on from its own rows.
 The head key is also a queryable, so a robot that
 (re)starts pulls the latest. The pool is durable: annotations are kept in
 ``{state_dir}/trainer/``, together with the head version, and replayed on restart (the UI also
@@ -30,8 +32,9 @@ from shared.wire.bus import Mailbox, RateMeter, declare_publisher, open_session,
 from shared.config import ConfigError
 from shared.detection.data import load_split
 from shared.detection.calibrate import Calibration, detector_rows
-from shared.detection.model import last_layer, load_checkpoint, model_id, read_bgr, robot_view
-from shared.detection.fewshot import FineTuner, WeightedMixtureSampler, cache_image, imprint, k_shot_images
+from shared.detection.model import CosineBoxPredictor, last_layer, load_checkpoint, model_id, read_bgr, robot_view
+from shared.detection.fewshot import (FineTuner, WeightedMixtureSampler, blend_imprint, cache_image, class_imprints,
+                                     imprint, k_shot_images)
 from shared.detection.headsync import head_message
 from shared.paths import aquarium_dir, base_checkpoint
 from shared.wire.protocol import Annotation, Keys, ProtocolError, TrainerStatus, decode
@@ -47,7 +50,7 @@ class TrainerCore:
                  batch: int = 4, idle_after_iters: int = 10000, head_dtype: str = "float16", seed: int = 0,
                  imprint: str = "centred", fixed: str = "base", regression: str = "base-mean",
                  calibration_false_alarms: float = 0.05, calibration_floor: float = 0.1,
-                 calibration_min_images: int = 10, mirror_shots: bool = True):
+                 calibration_min_images: int = 10, mirror_shots: bool = True, imprint_blend: float = 0.3):
         if imprint not in ("centred", "plain"):
             raise ConfigError(f"trainer.imprint must be \"centred\" or \"plain\", got {imprint!r}")
         if fixed not in ("base", "none"):
@@ -64,6 +67,9 @@ class TrainerCore:
         self.image_root = Path(image_root)
         self.centred = imprint == "centred"
         self.mirror_shots = bool(mirror_shots)  # trainer.mirror_shots (shared.detection.fewshot.cache_image)
+        if not 0.0 <= float(imprint_blend) <= 1.0:
+            raise ConfigError(f"trainer.imprint_blend must be in [0, 1], got {imprint_blend!r}")
+        self.imprint_blend = float(imprint_blend)  # trainer.imprint_blend (shared.detection.fewshot.blend_imprint)
         # background and base rows stay fixed (fixed = "base"): fine-tuning on a few K-shot base
         # images otherwise forgot the base classes (base AP 2.0 -> 0.4-0.8; docs/detector.md)
         frozen = [0] + [self.predictor.slot_of(c) for c in self.base_classes] if fixed == "base" else []
@@ -247,19 +253,31 @@ class TrainerCore:
         return (not self.calibration_pending and self.calibration.ready and bool(self.taught())
                 and self.head_calibration < len(self.calibration.photos))
 
-    def calibrate(self) -> dict[str, float]:
-        """Set and return the taught classes' calibrated thresholds ({} while the calibration has
-        fewer than its ``min_images`` photos: the robots then box them at their own threshold)."""
-        self.predictor.score_thresholds = self.calibration.thresholds(self.predictor, self.taught())
-        return dict(self.predictor.score_thresholds)
+    def head_predictor(self) -> CosineBoxPredictor:
+        """The last layer as the robots get it: the fine-tuned rows of the taught classes with
+        ``imprint_blend`` of their ImageNet part from their imprint over every shot so far
+        (:func:`~shared.detection.fewshot.blend_imprint`); a copy, the fine-tuning goes on from its own rows."""
+        caches = [c for c in self.ft.pool.values() if c.kind == "novel"]
+        imprints = class_imprints(caches, self.taught(), self.predictor, self.centred) if self.imprint_blend else {}
+        return blend_imprint(self.predictor, imprints, self.imprint_blend)
+
+    def calibrate(self, head: CosineBoxPredictor | None = None) -> dict[str, float]:
+        """Set and return the taught classes' thresholds calibrated for ``head`` (default
+        :meth:`head_predictor`; {} while the calibration has fewer than its ``min_images`` photos:
+        the robots then box them at their own threshold)."""
+        head = head if head is not None else self.head_predictor()
+        head.score_thresholds = self.calibration.thresholds(head, self.taught())
+        self.predictor.score_thresholds = dict(head.score_thresholds)  # the status shows them
+        return dict(head.score_thresholds)
 
     def next_head(self) -> bytes:
-        """The current last layer as the next head version (encoded HeadUpdate), with the taught
-        classes' thresholds calibrated for it (:meth:`calibrate`); persists the version."""
-        self.calibrate()
+        """The last layer as the next head version (encoded HeadUpdate, :meth:`head_predictor`), with
+        the taught classes' thresholds calibrated for it (:meth:`calibrate`); persists the version."""
+        head = self.head_predictor()
+        self.calibrate(head)
         self.head_calibration = len(self.calibration.photos)
         self.version += 1
-        msg = head_message(self.predictor, self.version, self.model_id, self.head_dtype, self.ft.iteration,
+        msg = head_message(head, self.version, self.model_id, self.head_dtype, self.ft.iteration,
                            reference=self.reference)
         payload = msg.encode()
         self.changed_since_publish = False
@@ -295,15 +313,19 @@ def queue_base_pool(core: TrainerCore, t) -> int:
     return queued
 
 
-def core_from_config(cfg) -> TrainerCore:
+def core_from_config(cfg, model=None, keep_state: bool = True, image_root: Path | None = None) -> TrainerCore:
+    """The trainer ``cfg.trainer`` describes, its base pool and calibration photos queued. ``model``: instead of
+    ``trainer.checkpoint``; ``keep_state`` False: no annotations or head versions kept (the research probes);
+    ``image_root``: where annotation image paths are relative to, instead of the configured one."""
     t = cfg.trainer
-    model = load_checkpoint(base_checkpoint(t.checkpoint), cfg.backbone.weights)
-    image_root = t.image_root or cfg.base.data_dir or "var/base"
-    state = Path(cfg.runtime.state_dir) / "trainer"
+    model = model if model is not None else load_checkpoint(base_checkpoint(t.checkpoint), cfg.backbone.weights)
+    image_root = image_root or t.image_root or cfg.base.data_dir or "var/base"
+    state = Path(cfg.runtime.state_dir) / "trainer" if keep_state else None
     core = TrainerCore(model, state, Path(image_root), t.ratio, t.lr, t.batch, t.idle_after_iters,
                        t.head_dtype, imprint=t.imprint, fixed=t.fixed,
                        regression=t.regression, calibration_false_alarms=t.calibration_false_alarms,
-                       calibration_floor=t.calibration_floor, mirror_shots=t.mirror_shots)
+                       calibration_floor=t.calibration_floor, mirror_shots=t.mirror_shots,
+                       imprint_blend=t.imprint_blend)
     queued = queue_base_pool(core, t)
     if queued or core.calibration_pending:
         log.info("base pool: %d images (%d-shot per base class), then %d calibration photos, cached while the "

@@ -7,11 +7,13 @@
 * Samplers: :class:`TFASampler` (fixed balanced K-shot set, uniform minibatches) and
   :class:`WeightedMixtureSampler` (AirInteraction: novel images ``r`` times as often as base).
 * :func:`imprint` sets a class's cosine weight from the normalised box-head features of its
-  boxes, so a class is detectable the moment its first box arrives.
+  boxes, so a class is detectable the moment its first box arrives; :func:`blend_imprint` gives a
+  fine-tuned row back a share of its imprint (what the trainer publishes).
 * :func:`k_shot_images` draws TFA-style K-shot sets (K instances of a class in total).
 """
 from __future__ import annotations
 
+import copy
 import random
 from dataclasses import dataclass
 from typing import Iterable, Sequence
@@ -58,8 +60,8 @@ class ImageCache:
         return sum(t.numel() * t.element_size() for t in (self.proposals, self.features, self.matched, self.reg_targets))
 
 
-def frozen_forward(model, bgr: np.ndarray, boxes: np.ndarray | None = None, n_proposals: int | None = None):
-    """Transform + backbone + RPN (eval mode): ``(feature maps, image list, proposals, gt boxes)``."""
+def frozen_maps(model, bgr: np.ndarray, boxes: np.ndarray | None = None):
+    """Transform + backbone (eval mode): ``(feature maps, image list, gt boxes in the transformed pixels)``."""
     model.eval()
     t = imagenet_rgb_tensor(bgr)
     tgt = None
@@ -67,7 +69,13 @@ def frozen_forward(model, bgr: np.ndarray, boxes: np.ndarray | None = None, n_pr
         tgt = [{"boxes": torch.as_tensor(np.asarray(boxes, np.float32)).reshape(-1, 4),
                 "labels": torch.zeros(len(boxes), dtype=torch.int64)}]
     il, tgt = model.transform([t], tgt)
-    fm = feature_maps(model, il.tensors)
+    gt = tgt[0]["boxes"] if tgt is not None else torch.zeros(0, 4)
+    return feature_maps(model, il.tensors), il, gt
+
+
+def frozen_forward(model, bgr: np.ndarray, boxes: np.ndarray | None = None, n_proposals: int | None = None):
+    """Transform + backbone + RPN (eval mode): ``(feature maps, image list, proposals, gt boxes)``."""
+    fm, il, gt = frozen_maps(model, bgr, boxes)
     rpn = model.rpn
     saved = dict(rpn._pre_nms_top_n), dict(rpn._post_nms_top_n)
     if n_proposals:
@@ -77,7 +85,6 @@ def frozen_forward(model, bgr: np.ndarray, boxes: np.ndarray | None = None, n_pr
         props, _ = rpn(il, fm)
     finally:
         rpn._pre_nms_top_n, rpn._post_nms_top_n = saved
-    gt = tgt[0]["boxes"] if tgt is not None else torch.zeros(0, 4)
     return fm, il, props[0], gt
 
 
@@ -116,7 +123,7 @@ def cache_image(model, bgr: np.ndarray, boxes: np.ndarray, labels: Sequence[str]
     feats = box_features(model, fm, il, allp, rows)
     if mirror and len(gt):
         flipped = mirrored_boxes(boxes, bgr.shape[1])
-        fm_m, il_m, _, gt_m = frozen_forward(model, np.ascontiguousarray(bgr[:, ::-1]), flipped, 1)
+        fm_m, il_m, gt_m = frozen_maps(model, np.ascontiguousarray(bgr[:, ::-1]), flipped)  # no proposals needed
         gt_feats = box_features(model, fm_m, il_m, gt_m, torch.arange(len(gt_m)))
         feats = torch.cat([feats[:len(props)], (feats[len(props):] + gt_feats) / 2])
     if len(gt):
@@ -248,6 +255,51 @@ def imprint(predictor: CosineBoxPredictor, name: str, features: torch.Tensor,
     with torch.no_grad():
         predictor.cls_weight[slot] = w * predictor.cls_weight[slot].norm().clamp(min=1e-6)
     return slot
+
+
+def class_imprints(caches: Iterable[ImageCache], classes: Iterable[str], predictor: CosineBoxPredictor,
+                   centred: bool = True) -> dict[str, torch.Tensor]:
+    """Each of ``classes``' imprint (:func:`imprint_weight`) from every box of it in ``caches`` (its
+    shots so far), centred on those images' background RoIs; a class without a box is left out."""
+    out = {}
+    for name in classes:
+        feats, bgs = [], []
+        for c in caches:
+            if name in c.gt_labels:
+                feats.append(c.gt_features(name))
+                bgs.append(c.background_features())
+        if feats:
+            out[name] = imprint_weight(torch.cat(feats), torch.cat(bgs) if centred else None, predictor.normalized)
+    return out
+
+
+def blend_imprint(predictor: CosineBoxPredictor, imprints: dict[str, torch.Tensor], share: float) -> CosineBoxPredictor:
+    """A copy of ``predictor`` whose rows of ``imprints``' classes have ``share`` of their ImageNet part's
+    direction from the imprint and the rest from the fine-tuned row (Wortsman et al.'s WiSE-FT, per row).
+
+    Fine-tuning on one to three shots makes a row precise on what it was shown but turns it away from
+    other objects of its class; the imprint generalises better and boxes more that is not the class
+    (docs/detector.md, "Fine-tuned rows blended with their imprint"). Only the part a semantic model
+    reads from ImageNet is blended (blending the box head's part too gave nothing); the box-head part,
+    the box regression and every other row stay as they are, so a model without that part, or
+    ``share`` 0, gets the rows unchanged."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"the imprint's share must be in [0, 1], got {share}")
+    out = copy.deepcopy(predictor)
+    if not predictor.split or share == 0.0:
+        return out
+    sp = predictor.split
+    with torch.no_grad():
+        for name, w in imprints.items():
+            slot = out.slot_of(name)
+            if slot is None:
+                continue
+            row = F.normalize(out.cls_weight[slot].float(), dim=0)
+            w = F.normalize(w.float(), dim=0)
+            row[sp:] = (1.0 - share) * row[sp:] + share * w[sp:]
+            # the cosine normalises the row: only its direction matters; keep its norm for the fine-tuning
+            out.cls_weight[slot] = F.normalize(row, dim=0) * out.cls_weight[slot].norm()
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
