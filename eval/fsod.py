@@ -139,15 +139,9 @@ def run_method(method, model, ec, eval_imgs, shots_novel, shots_base, cache, nov
     centred = args.imprint == "centred"
     base_items = [(i, b, "base") for i, b in shots_base]
     if method == "imprint":
-        feats, bgs = {}, {}
-        for i, b in shots_novel:
-            c, _ = cache.get(i, b, "novel")
-            for lab in set(c.gt_labels):
-                feats.setdefault(lab, []).append(c.gt_features(lab))
-                bgs.setdefault(lab, []).append(c.background_features())
-        for lab in novel:
-            if lab in feats:
-                imprint(pred, lab, torch.cat(feats[lab]), torch.cat(bgs[lab]) if centred else None)
+        shot_caches = [cache.get(i, b, "novel")[0] for i, b in shots_novel]
+        for lab, w in class_imprints(shot_caches, novel, pred, centred).items():
+            pred.add_class(lab, w)
         ap = evaluate(model, ec, eval_imgs, pred, novel, args.score_thresh)
         return {"curve": [(t, ap["AP"], ap["AP50"]) for t in checkpoints], "final": ap,
                 "base_after": evaluate(model, ec, eval_imgs, pred, args.base_list), "iterations": 0}

@@ -261,11 +261,10 @@ class TrainerCore:
         imprints = class_imprints(caches, self.taught(), self.predictor, self.centred) if self.imprint_blend else {}
         return blend_imprint(self.predictor, imprints, self.imprint_blend)
 
-    def calibrate(self, head: CosineBoxPredictor | None = None) -> dict[str, float]:
-        """Set and return the taught classes' thresholds calibrated for ``head`` (default
-        :meth:`head_predictor`; {} while the calibration has fewer than its ``min_images`` photos:
-        the robots then box them at their own threshold)."""
-        head = head if head is not None else self.head_predictor()
+    def calibrate(self, head: CosineBoxPredictor) -> dict[str, float]:
+        """Set and return the taught classes' thresholds calibrated for ``head`` (:meth:`head_predictor`;
+        {} while the calibration has fewer than its ``min_images`` photos: the robots then box them at
+        their own threshold)."""
         head.score_thresholds = self.calibration.thresholds(head, self.taught())
         self.predictor.score_thresholds = dict(head.score_thresholds)  # the status shows them
         return dict(head.score_thresholds)
