@@ -9,7 +9,9 @@
 * ``finetune_it_per_s``: last-layer iterations/s on cached box-head features (4 images x 128 RoIs);
 * ``full_forward_it_per_s``: the same step through full forward passes (what the cache saves);
 * ``annotation_to_detection_s``: an annotation put on Zenoh -> the robot's first detection of the
-  new class on a held-out photo (router, trainer and detector in this process, loopback);
+  new class (``BENCH_CLASS``) on a held-out photo (router, trainer and detector in this process, loopback);
+  ``annotation_to_detection_by_class``: the same for each class of the data set the checkpoint does not
+  know (each from its own first training photo, on its own six held-out photos, a fresh trainer each);
 * ``head_payload_bytes`` (the trainer's head after the run, as sent: the slots that differ from the
   checkpoint) and ``head_payload_bytes_20_classes`` (20 taught classes, as sent; ``_whole``: a
   whole 20-class layer, as heads were sent before 2026-12-18).
@@ -30,10 +32,21 @@ from shared.detection.boxes import on_instance, truth_of
 from shared.paths import aquarium_dir, base_checkpoint
 
 CHECKPOINT = base_checkpoint()
-SHOT_PHOTOS, HELD_OUT_PHOTOS = 3, 6  # the stingray photos annotated / watched (research/probe_bench_annotation.py)
+SHOT_PHOTOS, HELD_OUT_PHOTOS = 3, 6  # the photos of a class annotated / watched (research/probe_bench_annotation.py)
+BENCH_CLASS = "stingray"  # the class of the headline figures (annotation_to_detection_s, the bare imprint's)
 
 
-def _images(novel: str = "stingray"):
+def novel_classes(model) -> list[str]:
+    """The data set's classes that ``model`` was not trained on (the classes an operator would teach it)."""
+    from shared.detection.data import load_split
+    from shared.detection.model import last_layer
+
+    _, names = load_split(str(aquarium_dir()), ["train"])
+    known = set(last_layer(model).class_names)
+    return [c for c in names if c not in known]
+
+
+def _images(novel: str = BENCH_CLASS):
     from shared.detection.data import photos_of
 
     return (photos_of(str(aquarium_dir()), "train", novel, SHOT_PHOTOS),
@@ -106,10 +119,12 @@ def bench_finetune(model, images, steps: int = 200) -> tuple[float, float]:
     return cached, full
 
 
-def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int | None = None) -> tuple[float, int, float]:
-    """Seconds from an annotation's put to the first robot box of its class on one of its instances
-    (IoU >= 0.5; NaN if none within ``timeout``), to its first box anywhere, and to the head on the
-    robot; and the head's bytes. ``first_head_iters``: the trainer's warm-up (default: the config's)."""
+def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int | None = None,
+                                  novel: str = BENCH_CLASS) -> tuple[float, float, int, float]:
+    """Seconds from an annotation of ``novel``'s first training photo to the first robot box of its class
+    on one of its instances in the held-out photos (IoU >= 0.5; NaN if none within ``timeout``), to its
+    first box anywhere, and to the head on the robot; and the head's bytes. ``first_head_iters``: the
+    trainer's warm-up (default: the config's)."""
     from shared.wire.bus import Mailbox, open_session, put, subscribe
     from shared.config import load_config
     from shared.detection.model import load_checkpoint, read_bgr
@@ -120,7 +135,6 @@ def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int |
     import socket
     import tempfile
 
-    novel = "stingray"
     shots, held = _images(novel)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -246,6 +260,16 @@ def bench_detector(quick: bool = False) -> dict:
         latency, any_box, head_bytes, t_head = bench_annotation_to_detection()
         out.update(_delays(latency, any_box, t_head))
         out["head_payload_bytes"] = head_bytes
+        # every class an operator could teach this model, not only the stingray above: each from the first
+        # training photo that shows it, on its own held-out photos (a fresh trainer and robot each)
+        by_class = {}
+        for c in novel_classes(model):
+            if c == BENCH_CLASS:
+                by_class[c] = _delays(latency, any_box, t_head)
+            else:
+                lat, anyb, _, th = bench_annotation_to_detection(novel=c)
+                by_class[c] = _delays(lat, anyb, th)
+        out["annotation_to_detection_by_class"] = by_class
         # the same with the bare imprint as the first head (trainer.first_head_iters = 0, the
         # behaviour before 2026-12-16): it scores half the frames without the class high, so since the
         # calibrated thresholds (2026-12-22) its own threshold is about 1 and its boxes wait for the next head

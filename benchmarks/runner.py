@@ -105,6 +105,12 @@ def write_markdown(results: dict, path: Path) -> None:
                   "| annotation -> robot-side box of the new class on one of its instances (IoU >= 0.5), s "
                   f"(first box of it anywhere; head on the robot) | {_seconds(d['annotation_to_detection_s'])} "
                   f"({_seconds(d.get('annotation_to_any_box_s'))}; {d['annotation_to_robot_head_s']:.2f}) | <= 15 |",
+                  *([f"| the same for each class the checkpoint was not trained on, from its own first training "
+                     f"photo on its own held-out photos | "
+                     + "; ".join(f"{c} {_seconds(v['annotation_to_detection_s'])} "
+                                 f"({_seconds(v['annotation_to_any_box_s'])}; {v['annotation_to_robot_head_s']:.2f})"
+                                 for c, v in by.items()) + " | <= 15 |"]
+                    if (by := d.get("annotation_to_detection_by_class")) else []),
                   *([f"| the same with the bare imprint as the first head (trainer.first_head_iters = 0; it "
                      f"scores about half the frames without the class high, so its calibrated threshold is about 1, "
                      f"docs/detector.md) | "

@@ -1,5 +1,8 @@
 """`make bench`'s default-mission figures and its markdown table (a short stream)."""
 import os
+from types import SimpleNamespace
+
+import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -36,14 +39,41 @@ def test_detector_rows_name_the_bare_imprint_beside_the_default(tmp_path):
            "full_forward_it_per_s": 2.2, "annotation_to_detection_s": None, "annotation_to_any_box_s": 1.2,
            "annotation_to_robot_head_s": 0.8, "head_payload_bytes": 77000, "head_payload_bytes_20_classes": 108000,
            "bare_imprint": {"annotation_to_detection_s": 1.01, "annotation_to_any_box_s": 0.81,
-                            "annotation_to_robot_head_s": 0.4}}
+                            "annotation_to_robot_head_s": 0.4},
+           "annotation_to_detection_by_class": {
+               "puffin": {"annotation_to_detection_s": None, "annotation_to_any_box_s": None,
+                          "annotation_to_robot_head_s": 1.9},
+               "starfish": {"annotation_to_detection_s": 2.5, "annotation_to_any_box_s": 2.25,
+                            "annotation_to_robot_head_s": 1.75}}}
     results = results_of(detector=det)
     write_markdown(results, tmp_path / "README.md")
     rows = [r for r in (tmp_path / "README.md").read_text().splitlines() if "annotation -> robot-side box" in r
-            or "bare imprint" in r]
-    assert len(rows) == 2
+            or "bare imprint" in r or "not trained on" in r]
+    assert len(rows) == 3
     assert "| none in 60 s (1.20; 0.80) | <= 15 |" in rows[0]
-    assert "first_head_iters = 0" in rows[1] and "| 1.01 (0.81; 0.40) |" in rows[1]
+    assert rows[1].endswith("| puffin none in 60 s (none in 60 s; 1.90); starfish 2.50 (2.25; 1.75) | <= 15 |")
+    assert "first_head_iters = 0" in rows[2] and "| 1.01 (0.81; 0.40) |" in rows[2]
+    # results written before the per-class figures existed still render
+    old = {k: v for k, v in det.items() if k != "annotation_to_detection_by_class"}
+    write_markdown(results_of(detector=old), tmp_path / "old.md")
+    assert "not trained on" not in (tmp_path / "old.md").read_text()
+
+
+def test_the_bench_teaches_every_class_the_checkpoint_lacks():
+    from benchmarks.detector import novel_classes
+    from shared.detection.data import load_split
+    from shared.detection.model import CosineBoxPredictor
+    from shared.paths import aquarium_dir
+
+    if not aquarium_dir().exists():
+        pytest.skip("needs the aquarium data set (../shared/data/aquarium)")
+    _, names = load_split(str(aquarium_dir()), ["train"])
+
+    def model(classes):  # all novel_classes reads of a model is its last layer (roi_heads.box_predictor)
+        return SimpleNamespace(roi_heads=SimpleNamespace(box_predictor=CosineBoxPredictor(8, classes)))
+
+    assert len(names) == 7 and novel_classes(model(names[:4])) == names[4:]
+    assert novel_classes(model(names)) == []
 
 
 def test_protocol_figures_keep_the_wire_bytes_and_name_the_bad_field(tmp_path):
