@@ -36,12 +36,13 @@ SHOT_PHOTOS, HELD_OUT_PHOTOS = 3, 6  # the photos of a class annotated / watched
 BENCH_CLASS = "stingray"  # the class of the headline figures (annotation_to_detection_s, the bare imprint's)
 
 
-def novel_classes(model) -> list[str]:
-    """The data set's classes that ``model`` was not trained on (the classes an operator would teach it)."""
+def novel_classes(model, dataset: str | Path | None = None) -> list[str]:
+    """The classes of ``dataset`` (default the aquarium set) that ``model`` was not trained on: the classes an
+    operator would teach it."""
     from shared.detection.data import load_split
     from shared.detection.model import last_layer
 
-    _, names = load_split(str(aquarium_dir()), ["train"])
+    _, names = load_split(str(dataset or aquarium_dir()), ["train"])
     known = set(last_layer(model).class_names)
     return [c for c in names if c not in known]
 

@@ -2,8 +2,6 @@
 import os
 from types import SimpleNamespace
 
-import pytest
-
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from shared.config import load_config
@@ -59,21 +57,26 @@ def test_detector_rows_name_the_bare_imprint_beside_the_default(tmp_path):
     assert "not trained on" not in (tmp_path / "old.md").read_text()
 
 
-def test_the_bench_teaches_every_class_the_checkpoint_lacks():
-    from benchmarks.detector import novel_classes
-    from shared.detection.data import load_split
-    from shared.detection.model import CosineBoxPredictor
-    from shared.paths import aquarium_dir
+def test_the_bench_teaches_every_class_the_checkpoint_lacks(tmp_path):
+    import cv2
+    import numpy as np
 
-    if not aquarium_dir().exists():
-        pytest.skip("needs the aquarium data set (../shared/data/aquarium)")
-    _, names = load_split(str(aquarium_dir()), ["train"])
+    from benchmarks.detector import novel_classes
+    from shared.detection.model import CosineBoxPredictor
+
+    names = ["fish", "jellyfish", "penguin", "shark", "puffin", "starfish", "stingray"]
+    (tmp_path / "data.yaml").write_text(f"names: {names}\n")
+    for sub in ("images", "labels"):
+        (tmp_path / "train" / sub).mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "train" / "images" / "a.jpg"), np.full((64, 64, 3), 128, np.uint8))
+    (tmp_path / "train" / "labels" / "a.txt").write_text("0 0.5 0.5 0.2 0.2\n")
 
     def model(classes):  # all novel_classes reads of a model is its last layer (roi_heads.box_predictor)
         return SimpleNamespace(roi_heads=SimpleNamespace(box_predictor=CosineBoxPredictor(8, classes)))
 
-    assert len(names) == 7 and novel_classes(model(names[:4])) == names[4:]
-    assert novel_classes(model(names)) == []
+    assert novel_classes(model(names[:4]), tmp_path) == names[4:]  # in the data set's order
+    assert novel_classes(model(names[2:5]), tmp_path) == ["fish", "jellyfish", "starfish", "stingray"]
+    assert novel_classes(model(names), tmp_path) == []
 
 
 def test_protocol_figures_keep_the_wire_bytes_and_name_the_bad_field(tmp_path):
