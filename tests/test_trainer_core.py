@@ -182,10 +182,16 @@ def test_heads_carry_thresholds_calibrated_on_base_photos_outside_the_pool(scene
     assert str(scene / "images" / "s1.jpg") not in {im.path for im in core.calibration_pending}
     assert core.on_annotation("k", ann(1, "ray")) == ["ray"]
     assert "thresholds" not in decode(HeadUpdate, core.next_head()).tensors  # nothing calibrated yet
+    assert core.calibration_coming()  # enough queued: a restarted service holds its first heads back meanwhile
     assert core.cache_base_image() and len(core.ft.pool) == 2 and not core.calibration.photos  # the pool first
     while core.cache_base_image():
         pass
     assert len(core.calibration.photos) == 3 and not core.caching and core.rejected == 0  # gone.jpg skipped
+    assert not core.calibration_coming()  # ready
+    few = TrainerCore(tiny(), None, scene, calibration_min_images=5)
+    assert few.queue_calibration_images(images, 10) == 5 and few.calibration_coming()
+    few.calibration_pending.pop()   # 4 left of the 5 it needs: no thresholds will come, nothing waits for them
+    assert not few.calibration_coming()
     assert core.calibration_news()  # the last head had none: the loop publishes one now, trained on or not
     core.train(5.0, max_iters=3)
     head = decode(HeadUpdate, core.next_head())

@@ -23,7 +23,7 @@ from shared.wire.bus import Mailbox, open_session, put, subscribe, wait_until
 from shared.config import load_config
 from shared.detection.data import load_split
 from shared.detection.model import last_layer, load_checkpoint, model_id
-from shared.detection.headsync import head_message
+from shared.detection.headsync import head_message, predictor_from_head
 from shared.paths import aquarium_dir, base_checkpoint
 from shared.wire.protocol import (Annotation, Detections, Frame, HeadUpdate, Keys, SceneAck, Status, TrainerStatus,
                              decode)
@@ -126,8 +126,14 @@ def test_annotation_to_robot_head_with_restarts(router, images, tmp_path):
         trainer.close()
         trainer = Running(run_trainer, cfg, trainer_core())
         assert wait_until(lambda: trainer.core.annotations == len(shots), 30)
-        # the replayed pool's head goes out after trainer.first_head_iters steps, as a new version
-        assert wait_until(lambda: trainer.core.version > v_before, 20)
+        # the replayed pool's head goes out after trainer.first_head_iters steps, as a new version, and
+        # only once enough calibration photos are cached again for its class's threshold: meanwhile the
+        # robot keeps the head it has (an uncalibrated one would be boxed at the robot's own threshold)
+        seen = [decode(HeadUpdate, p) for _, p in heads.drain()]
+        assert wait_until(lambda: seen.extend(decode(HeadUpdate, p) for _, p in heads.drain())
+                          or any(m.version > v_before for m in seen), 60)
+        first = min((m for m in seen if m.version > v_before), key=lambda m: m.version)
+        assert NOVEL in predictor_from_head(first, robot.core.reference).score_thresholds, "restarted head uncalibrated"
         assert trainer.core.shots[NOVEL] == sum(im.labels.count(NOVEL) for im in shots)
         assert wait_until(lambda: robot.core.head_version == trainer.core.version, 20)
         # once its calibration photos are cached the trainer sends a head with the class's threshold, though
@@ -136,7 +142,7 @@ def test_annotation_to_robot_head_with_restarts(router, images, tmp_path):
             (trainer.core.caching, trainer.core.predictor.score_thresholds, robot.core.thresholds)
         assert robot.core.thresholds == pytest.approx(trainer.core.predictor.score_thresholds, abs=1e-3)
         # heads on the wire are valid and small; versions are increasing
-        versions = [decode(HeadUpdate, p).version for _, p in heads.drain()]
+        versions = [m.version for m in seen] + [decode(HeadUpdate, p).version for _, p in heads.drain()]
         assert versions and versions == sorted(versions)
         print(f"annotation -> imprinted head on the robot: {imprint_latency:.2f} s")
         # the robot runs the taught head on held-out photos: their detections carry its version and

@@ -9,7 +9,8 @@ class, ``trainer.base_shots``, cached one image a pass once the trainer runs) an
 ``head_period_s`` while it changes. Each head carries a score threshold per taught class, calibrated on
 ``trainer.calibration_images`` base photos outside the pool (cached after it, one a pass): where at most
 ``calibration_false_alarms`` of them get a box of the class (shared.detection.calibrate); a head also goes
-out when that calibration is cached, so the thresholds reach the robots though fine-tuning may have stopped.
+out when that calibration is cached, so the thresholds reach the robots though fine-tuning may have stopped;
+a restarted trainer's first heads wait until enough of it is cached again (its robots hold calibrated heads).
 A published taught row takes ``trainer.imprint_blend`` of its ImageNet part from the imprint of all its shots
 (:meth:`TrainerCore.head_predictor`); the fine-tuning goes on from its own rows.
 The head key is also a queryable, so a robot that
@@ -253,6 +254,13 @@ class TrainerCore:
         return (not self.calibration_pending and self.calibration.ready and bool(self.taught())
                 and self.head_calibration < len(self.calibration.photos))
 
+    def calibration_coming(self) -> bool:
+        """Too few calibration photos cached for thresholds, but enough queued: a head with a taught class
+        sent now would carry none, and the robots would box the class at their own threshold until the
+        next head (the service's loop holds a restarted trainer's first heads back meanwhile)."""
+        c = self.calibration
+        return not c.ready and len(c.photos) + len(self.calibration_pending) >= c.min_images
+
     def head_predictor(self) -> CosineBoxPredictor:
         """The last layer as the robots get it: the fine-tuned rows of the taught classes with
         ``imprint_blend`` of their ImageNet part from their imprint over every shot so far
@@ -348,11 +356,28 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
         """The fine-tuning iteration at which a head with a new class goes out; None: at once."""
         return core.ft.iteration + warmup if warmup and core.wants_training() else None
 
+    # A restarted trainer's robots hold a head calibrated before the restart, and its calibration
+    # photos are cached anew (about 0.75 s each): its first heads wait for enough of them, as an
+    # uncalibrated head would have the robots box the taught classes at their own, far lower threshold
+    # (the blended rows score high on much that is not the class). A trainer's first start keeps its
+    # first head fast instead: its robots have nothing of the class to lose.
+    hold = False
+
+    def holding() -> bool:
+        return hold and core.calibration_coming()
+
+    def first_head_or_now() -> int | None:
+        """first_head_due, or the current iteration (no more steps) while a head must wait for the calibration."""
+        due = first_head_due()
+        return core.ft.iteration if due is None and holding() else due
+
     first_head_at: int | None = None   # the pending head's iteration (first_head_due)
+    warm_from = 0                      # the iteration its steps against the whole pool count from
     restored = core.restore()
     if restored:
         log.info("restored %d annotations; head version %d", restored, core.version)
-        first_head_at = first_head_due()
+        hold = core.calibration_coming()
+        first_head_at, warm_from = first_head_or_now(), core.ft.iteration
         if first_head_at is None:
             latest["head"] = core.next_head()  # put once the session is open
     annotations = Mailbox()
@@ -387,16 +412,17 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
 
         while not stop.is_set():
             # the base pool is cached one image a pass (one cache_image), between annotations and steps;
-            # the calibration photos not while a new class waits for its first head (due in about 0.4 s),
-            # the pool's images even then, and that head's warm-up counts from the whole pool: fine-tuned
+            # the calibration photos not while a new class waits for its first head (due in about 0.4 s)
+            # unless that head waits for them (holding: a restarted trainer), the pool's images even then, and that head's warm-up counts from the whole pool: fine-tuned
             # against part of it, the first head would be another than the trainer's (a trainer annotated
             # within seconds of its start)
             pooling = bool(core.base_pending)
-            if (first_head_at is None or pooling) and core.cache_base_image():
+            if (first_head_at is None or pooling or holding()) and core.cache_base_image():
                 if pooling and not core.base_pending:
                     log.info("base pool cached: %d images", sum(c.kind == "base" for c in core.ft.pool.values()))
                     if first_head_at is not None:
-                        first_head_at = core.ft.iteration + warmup
+                        first_head_at = core.ft.iteration + (first_head_at > warm_from) * warmup
+                        warm_from = core.ft.iteration
                 elif not core.caching:
                     log.info("calibration cached: %d photos", len(core.calibration.photos))
             for key, payload in annotations.drain():
@@ -404,19 +430,21 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
                 if imprinted is not None:
                     period = t.head_period_s
                 if imprinted:  # a new class: its first head goes out soon
-                    first_head_at = first_head_due()
+                    first_head_at, warm_from = first_head_or_now(), core.ft.iteration
                     if first_head_at is None:
                         publish("imprint")
-            if core.wants_training():  # a new class trains while the pool is still being cached
-                left = None if first_head_at is None else max(1, first_head_at - core.ft.iteration)
-                for _ in range(core.train(0.1, left)):
+            # a new class trains while the pool is still being cached; a first head held for the
+            # calibration waits with exactly its warm-up steps (none beyond them)
+            left = None if first_head_at is None else first_head_at - core.ft.iteration
+            if core.wants_training() and (left is None or left > 0 or core.base_pending):
+                for _ in range(core.train(0.1, None if left is None else max(1, left))):
                     meter.tick()
             elif not core.caching:
                 annotations.wait(0.1)
             now = time.monotonic()
-            if first_head_at is not None and not core.base_pending and (core.ft.iteration >= first_head_at
-                                                                        or not core.wants_training()):
-                steps = warmup - (first_head_at - core.ft.iteration)
+            if first_head_at is not None and not core.base_pending and not holding() \
+                    and (core.ft.iteration >= first_head_at or not core.wants_training()):
+                steps = core.ft.iteration - warm_from
                 first_head_at = None
                 publish(f"new class, {steps} iterations against the whole pool; loss {core.ft.last_loss:.3f}")
             elif first_head_at is None and core.calibration_news():
