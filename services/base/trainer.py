@@ -361,10 +361,8 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
     # uncalibrated head would have the robots box the taught classes at their own, far lower threshold
     # (the blended rows score high on much that is not the class). A trainer's first start keeps its
     # first head fast instead: its robots have nothing of the class to lose.
-    hold = False
-
     def holding() -> bool:
-        return hold and core.calibration_coming()
+        return bool(restored) and core.calibration_coming()
 
     def first_head_or_now() -> int | None:
         """first_head_due, or the current iteration (no more steps) while a head must wait for the calibration."""
@@ -376,7 +374,6 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
     restored = core.restore()
     if restored:
         log.info("restored %d annotations; head version %d", restored, core.version)
-        hold = core.calibration_coming()
         first_head_at, warm_from = first_head_or_now(), core.ft.iteration
         if first_head_at is None:
             latest["head"] = core.next_head()  # put once the session is open
@@ -413,16 +410,15 @@ def run(cfg, stop, core: TrainerCore | None = None) -> int:
         while not stop.is_set():
             # the base pool is cached one image a pass (one cache_image), between annotations and steps;
             # the calibration photos not while a new class waits for its first head (due in about 0.4 s)
-            # unless that head waits for them (holding: a restarted trainer), the pool's images even then, and that head's warm-up counts from the whole pool: fine-tuned
-            # against part of it, the first head would be another than the trainer's (a trainer annotated
-            # within seconds of its start)
+            # unless that head waits for them (holding: a restarted trainer), the pool's images even then,
+            # and that head's warm-up counts from the whole pool: fine-tuned against part of it, the first
+            # head would be another than the trainer's (a trainer annotated within seconds of its start)
             pooling = bool(core.base_pending)
             if (first_head_at is None or pooling or holding()) and core.cache_base_image():
                 if pooling and not core.base_pending:
                     log.info("base pool cached: %d images", sum(c.kind == "base" for c in core.ft.pool.values()))
-                    if first_head_at is not None:
-                        first_head_at = core.ft.iteration + (first_head_at > warm_from) * warmup
-                        warm_from = core.ft.iteration
+                    if first_head_at is not None:  # the same warm-up, counted from the whole pool
+                        first_head_at, warm_from = core.ft.iteration + first_head_at - warm_from, core.ft.iteration
                 elif not core.caching:
                     log.info("calibration cached: %d photos", len(core.calibration.photos))
             for key, payload in annotations.drain():
