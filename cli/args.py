@@ -9,14 +9,12 @@ import argparse
 
 from cli.argtypes import non_negative_int, positive_float, positive_int
 
-from shared.paths import base_checkpoint
-
-DEFAULT_BASE = "fish,jellyfish,penguin,shark"
+from shared.paths import DEFAULT_BASE_CLASSES, base_checkpoint
 
 
 def train_base(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default=None, help="YOLO directory or COCO JSON (default: the aquarium set)")
-    p.add_argument("--base", default=DEFAULT_BASE, help="comma-separated base classes")
+    p.add_argument("--base", default=DEFAULT_BASE_CLASSES, help="comma-separated base classes")
     p.add_argument("--train-splits", default="train", help="splits to train on, comma-separated")
     p.add_argument("--other-images", choices=("background", "drop"), default="background",
                    help="training photos showing a class that is not a base class: keep them with those boxes "
@@ -85,7 +83,7 @@ def train_base(p: argparse.ArgumentParser) -> None:
 def eval_fsod(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default=None, help="YOLO directory or COCO JSON (default: the aquarium set)")
     p.add_argument("--checkpoint", default=str(base_checkpoint()), help="base detector checkpoint")
-    p.add_argument("--base", default="fish,jellyfish,penguin,shark", help="comma-separated base classes (in the checkpoint)")
+    p.add_argument("--base", default=DEFAULT_BASE_CLASSES, help="comma-separated base classes (in the checkpoint)")
     p.add_argument("--novel", default="puffin,starfish,stingray", help="comma-separated novel classes")
     p.add_argument("--shots", type=int, nargs="+", default=[1, 2, 3], help="K values: instances per novel class")
     p.add_argument("--ratio", type=float, nargs="+", default=[1, 2, 3], help="AirInteraction mixture ratios r (novel images r times as often)")

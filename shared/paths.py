@@ -10,6 +10,10 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
+# The default data set's base classes: the committed checkpoint's, ``train-base --base``'s and ``eval fsod
+# --base``'s default (the Makefile's recipe trains on them).
+DEFAULT_BASE_CLASSES = "fish,jellyfish,penguin,shark"
+
 
 def cache_dir() -> Path:
     """Model cache (ImageNet backbone weights). ``AIRINT_CACHE`` overrides."""

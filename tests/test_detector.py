@@ -169,13 +169,36 @@ def test_train_base_writes_a_loadable_checkpoint_and_card(tmp_path):
     assert "two stages" in card2 and hashlib.sha256(out.read_bytes()).hexdigest()[:16] in card2
     with pytest.raises(SystemExit, match="--init"):
         train_base(["--max-images", "4", "--iters", "2", "--tune-from", "14", "--out", str(tmp_path / "x.pt")])
-    assert "their images stay as background" in card and "`make base-model-single`" in card2
+    assert "their images stay as background" in card
+    # four photos are not the Makefile's recipe: both stages' commands say so, and no make target is claimed
+    assert "make base-model-single" not in card2 and card2.split("Reproduce:")[1].count("--max-images 4") == 2
     # --other-images drop: the card says so and gives the commands, not the Makefile's recipe
     assert train_base(["--max-images", "4", "--iters", "2", "--batch", "2", "--input-size", "128", "--no-eval",
                        "--other-images", "drop", "--out", str(tmp_path / "d.pt"), "--card", str(tmp_path / "D.md")]) == 0
     card3 = (tmp_path / "D.md").read_text()
     assert "were left out (`--other-images drop`)" in card3 and "make base-model" not in card3
     assert "--other-images drop" in card3
+
+
+def test_a_cards_reproduce_line_names_a_make_target_only_for_the_default_data():
+    """A two-stage card says `make TARGET` only where the Makefile's recipe trains it: the default data set, base
+    classes, splits, every photo, seed 0. Any other run gets both stages' commands with the flags that chose
+    its data (a card for another split once said `make base-model`, which trains the default one)."""
+    from shared.paths import DEFAULT_BASE_CLASSES, aquarium_dir
+    from training.base import two_stages
+
+    s1 = {"iters": 2400, "batch": 4, "optimizer": "adamw", "lr": 0.001, "reduce": "pca", "threads": 2,
+          "sha256": "0" * 64, "base_classes": DEFAULT_BASE_CLASSES.split(","), "dataset": str(aquarium_dir()),
+          "train_splits": "train", "max_images": 0, "seed": 0, "other_images": "background"}
+    r = {**s1, "tune_from": 14, "schedule": "cosine", "iters": 1500, "lr": 0.0001}
+    _, reproduce = two_stages(s1, r, "", "", "base-model-single")
+    assert reproduce.startswith("`make base-model-single` (= `airint train-base --iters 2400")
+    for change, flag in [({"base_classes": ["fish", "shark"]}, "--base fish,shark"), ({"seed": 3}, "--seed 3"),
+                         ({"dataset": "/elsewhere/data"}, "--dataset /elsewhere/data"),
+                         ({"train_splits": "train,valid"}, "--train-splits train,valid"),
+                         ({"max_images": 4}, "--max-images 4"), ({"other_images": "drop"}, "--other-images drop")]:
+        _, reproduce = two_stages({**s1, **change}, {**r, **change}, "", "", "base-model-single")
+        assert "make" not in reproduce and reproduce.count(flag) == 2, change
 
 
 def test_base_training_can_leave_out_the_photos_of_other_classes():

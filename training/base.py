@@ -30,7 +30,7 @@ from shared.detection.data import (ProgressBar, build_eval_cache, coco_ap, dummy
 from shared.detection.model import (MAX_CROP, MAX_SEMANTIC, MIN_CROP, DetectorConfig, add_crop, add_semantic,
                              build_detector, guide_crops, last_layer, load_checkpoint, model_id, read_bgr,
                              run_blocks, save_checkpoint, set_pca_reduction, stored_key)
-from shared.paths import aquarium_dir
+from shared.paths import DEFAULT_BASE_CLASSES, aquarium_dir
 from training.loop import lr_schedule, take_step
 
 log = logging.getLogger("airint.train_base")
@@ -251,7 +251,8 @@ def train(args) -> dict:
 def _run_facts(args, base, dataset, train_imgs, all_names) -> dict:
     """What every run records of its data and machine, whichever detector it trains."""
     return {"base_classes": base, "dataset": str(dataset), "train_images": len(train_imgs),
-            "train_boxes": int(sum(len(i.labels) for i in train_imgs)), "seed": args.seed, "threads": args.threads,
+            "train_boxes": int(sum(len(i.labels) for i in train_imgs)), "train_splits": args.train_splits,
+            "max_images": args.max_images, "seed": args.seed, "threads": args.threads,
             "other_images": args.other_images, "other_classes": sorted(set(all_names) - set(base))}
 
 
@@ -277,24 +278,43 @@ def finish(model, result: dict, args, dataset, base, log_file) -> dict:
     return result
 
 
+def data_flags(r: dict) -> str:
+    """The flags that chose a run's data and seed where they are not train-base's defaults (the Makefile's
+    recipes use those): a card's commands must say which split they trained, or they reproduce the default one."""
+    flags = ""
+    if r.get("dataset") and Path(r["dataset"]).resolve() != aquarium_dir().resolve():
+        flags += f" --dataset {r['dataset']}"
+    if r.get("base_classes") and list(r["base_classes"]) != DEFAULT_BASE_CLASSES.split(","):
+        flags += f" --base {','.join(r['base_classes'])}"
+    if r.get("train_splits", "train") != "train":
+        flags += f" --train-splits {r['train_splits']}"
+    if r.get("other_images") == "drop":
+        flags += " --other-images drop"
+    if r.get("max_images"):
+        flags += f" --max-images {r['max_images']}"
+    if r.get("seed"):
+        flags += f" --seed {r['seed']}"
+    return flags
+
+
 def stage_command(r: dict) -> str:
-    drop = " --other-images drop" if r.get("other_images") == "drop" else ""
+    data = data_flags(r)
     if r.get("neck") == "fpn":
         second = f" --init STAGE1.pt --tune-from {r['tune_from']}" if r.get("tune_from") else ""
         return (f"airint train-base --neck fpn{second} --input-size {r['input_size']} --max-size {r['max_size']} "
                 f"--fpn-channels {r['fpn_channels']} --scales {' '.join(map(str, r['scales']))} "
                 f"--color-jitter {r['color_jitter']} --iters {r['iters']} --batch {r['batch']} "
-                f"--optimizer {r['optimizer']} --lr {r['lr']} --schedule {r['schedule']}{drop}"
+                f"--optimizer {r['optimizer']} --lr {r['lr']} --schedule {r['schedule']}{data}"
                 f"{' --semantic %d' % r['semantic'] if r.get('semantic') else ''}"
                 f"{' --crop %d --crop-top %d --crop-context %g' % (r['crop'], r['crop_top'], r['crop_context']) if r.get('crop') else ''}"
                 f"{' --crop-guide %d' % r['crop_guide'] if r.get('crop_guide') else ''}"
                 f" --threads {r['threads']}")
     if r.get("tune_from"):
         return (f"airint train-base --init STAGE1.pt --tune-from {r['tune_from']} --schedule {r['schedule']} "
-                f"--iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']}{drop} "
+                f"--iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']}{data} "
                 f"--threads {r['threads']}")
     return (f"airint train-base --iters {r['iters']} --batch {r['batch']} --optimizer {r['optimizer']} --lr {r['lr']} "
-            f"--reduce {r['reduce']}{' --joint' if r.get('joint') else ''}{drop} --threads {r['threads']}")
+            f"--reduce {r['reduce']}{' --joint' if r.get('joint') else ''}{data} --threads {r['threads']}")
 
 
 def frozen_stage_text(r: dict) -> str:
@@ -356,7 +376,7 @@ def two_stages(s1: dict, r: dict, first: str, second: str, target: str) -> tuple
                 f"{ap1.get('AP', float('nan')):.1f} / AP50 {ap1.get('AP50', float('nan')):.1f}):\n     "
                 + first.replace("\n  ", "\n     ") + "\n  2. " + second)
     reproduce = f"`{stage_command(s1)} --out STAGE1.pt`, then\n`{stage_command(r)}`"
-    if r.get("other_images", "background") == "background":  # the Makefile's recipe
+    if not data_flags(s1) and not data_flags(r):  # the Makefile's recipe: the default data, split and seed
         reproduce = f"`make {target}` (= {reproduce})"
     return schedule, reproduce
 
@@ -403,6 +423,8 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
     else:
         other_text = f"Boxes of every other class ({others}) were removed; their images stay as background."
     rows = "\n".join(f"| {c} | {v['AP']:.1f} | {v['AP50']:.1f} |" for c, v in ap.get("per_class", {}).items())
+    default_data = Path(r["dataset"]).resolve() == aquarium_dir().resolve()
+    source = " (Roboflow Aquarium Combined, CC BY 4.0, downscaled to 512 px)" if default_data else ""
     if r.get("neck") == "fpn":
         arch = f"""Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
 {frozen_text}: the outputs of blocks 6, 13 and 17 (strides 8, 16, 32) feed a feature pyramid
@@ -421,7 +443,7 @@ the base classes and {args.novel_capacity} novel slots. Input {r['input_size']}x
 {arch}
 Stored in fp16; loaded as fp32 by `shared.detection.model.load_checkpoint`.
 
-- **Data**: `{Path(r['dataset']).name}` (Roboflow Aquarium Combined, CC BY 4.0, downscaled to 512 px),
+- **Data**: `{Path(r['dataset']).name}`{source},
   split `{args.train_splits}`: {r['train_images']} images, {r['train_boxes']} boxes of the base classes.
   {other_text}
 - **Base classes** (slot order): {', '.join(r['base_classes'])}
