@@ -194,6 +194,7 @@ def test_a_cards_reproduce_line_names_a_make_target_only_for_the_default_data():
     _, reproduce = two_stages(s1, r, "", "", "base-model-single")
     assert reproduce.startswith("`make base-model-single` (= `airint train-base --iters 2400")
     for change, flag in [({"base_classes": ["fish", "shark"]}, "--base fish,shark"), ({"seed": 3}, "--seed 3"),
+                         ({"base_classes": ["fish", "traffic light"]}, "--base 'fish,traffic light'"),
                          ({"dataset": "/elsewhere/data"}, "--dataset /elsewhere/data"),
                          ({"train_splits": "train,valid"}, "--train-splits train,valid"),
                          ({"max_images": 4}, "--max-images 4"), ({"other_images": "drop"}, "--other-images drop")]:

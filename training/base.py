@@ -19,6 +19,7 @@ import hashlib
 import json
 import logging
 import random
+import shlex
 import time
 from pathlib import Path
 
@@ -283,11 +284,11 @@ def data_flags(r: dict) -> str:
     recipes use those): a card's commands must say which split they trained, or they reproduce the default one."""
     flags = ""
     if r.get("dataset") and Path(r["dataset"]).resolve() != aquarium_dir().resolve():
-        flags += f" --dataset {r['dataset']}"
+        flags += f" --dataset {shlex.quote(str(r['dataset']))}"
     if r.get("base_classes") and list(r["base_classes"]) != DEFAULT_BASE_CLASSES.split(","):
-        flags += f" --base {','.join(r['base_classes'])}"
+        flags += f" --base {shlex.quote(','.join(r['base_classes']))}"  # COCO names have spaces
     if r.get("train_splits", "train") != "train":
-        flags += f" --train-splits {r['train_splits']}"
+        flags += f" --train-splits {shlex.quote(r['train_splits'])}"
     if r.get("other_images") == "drop":
         flags += " --other-images drop"
     if r.get("max_images"):
