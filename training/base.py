@@ -279,11 +279,16 @@ def finish(model, result: dict, args, dataset, base, log_file) -> dict:
     return result
 
 
+def on_default_data(r: dict) -> bool:
+    """Whether a run's record names the default data set (``aquarium_dir``), or none."""
+    return not r.get("dataset") or Path(r["dataset"]).resolve() == aquarium_dir().resolve()
+
+
 def data_flags(r: dict) -> str:
     """The flags that chose a run's data and seed where they are not train-base's defaults (the Makefile's
     recipes use those): a card's commands must say which split they trained, or they reproduce the default one."""
     flags = ""
-    if r.get("dataset") and Path(r["dataset"]).resolve() != aquarium_dir().resolve():
+    if not on_default_data(r):
         flags += f" --dataset {shlex.quote(str(r['dataset']))}"
     if r.get("base_classes") and list(r["base_classes"]) != DEFAULT_BASE_CLASSES.split(","):
         flags += f" --base {shlex.quote(','.join(r['base_classes']))}"  # COCO names have spaces
@@ -424,8 +429,7 @@ def write_model_card(card: Path, ckpt: Path, r: dict, args) -> None:
     else:
         other_text = f"Boxes of every other class ({others}) were removed; their images stay as background."
     rows = "\n".join(f"| {c} | {v['AP']:.1f} | {v['AP50']:.1f} |" for c, v in ap.get("per_class", {}).items())
-    default_data = Path(r["dataset"]).resolve() == aquarium_dir().resolve()
-    source = " (Roboflow Aquarium Combined, CC BY 4.0, downscaled to 512 px)" if default_data else ""
+    source = " (Roboflow Aquarium Combined, CC BY 4.0, downscaled to 512 px)" if on_default_data(r) else ""
     if r.get("neck") == "fpn":
         arch = f"""Faster R-CNN (torchvision, TFA architecture) on the offline ImageNet MobileNetV2 features
 {frozen_text}: the outputs of blocks 6, 13 and 17 (strides 8, 16, 32) feed a feature pyramid
