@@ -471,8 +471,13 @@ def test_heads_reach_the_robot_after_an_outage_and_a_trainer_restart(world_facto
     # outage: a new class is taught meanwhile; the trainer publishes into the dead link
     w.control.set({"up": False})
     t_down = time.time()
+    # a head the trainer published just before the cut may still cross it (seen: applied 0.2 s after it), and the
+    # base's view of the trainer lags by a status period: only heads newer than the one it shows 1.5 s after the
+    # cut were surely put into the dead link, so only they can time the link's return
+    time.sleep(1.5)
+    v_cut = versions(w)[0]
     assert annotate(w, scenes[1], "diver", "a-diver")
-    assert wait_for(lambda: versions(w)[0] >= 2, 60), versions(w)
+    assert wait_for(lambda: versions(w)[0] > max(v_cut, 1), 60), (v_cut, versions(w))
     time.sleep(max(0.0, 8.0 - (time.time() - t_down)))
     trainer_at_up = versions(w)[0]
     w.control.set({"up": True})
