@@ -13,8 +13,10 @@ import math
 from pathlib import Path
 
 
-def runs(path):
-    return {(r["method"], r["shots"], r["seed"]): r for r in json.loads(Path(path).read_text())["runs"]}
+def load(path):
+    """(the file's model id, its runs by (method, shots, seed))."""
+    data = json.loads(Path(path).read_text())
+    return data.get("model_id", "?"), {(r["method"], r["shots"], r["seed"]): r for r in data["runs"]}
 
 
 def main():
@@ -24,13 +26,13 @@ def main():
     args = p.parse_args()
     ref = {}
     for path in args.ref:
-        ref.update(runs(path))
+        ref.update(load(path)[1])
     print("| file | model id | method | shots | seeds | novel AP50 | reference | difference ± s.e. | base AP50 after, lowest |")
     print("|---|---|---|---|---|---|---|---|---|")
     for path in args.runs:
-        model = json.loads(Path(path).read_text()).get("model_id", "?")
+        model, variant = load(path)
         pairs = collections.defaultdict(list)
-        for key, r in sorted(runs(path).items()):
+        for key, r in sorted(variant.items()):
             if key in ref:
                 pairs[key[:2]].append((r["final"]["AP50"], ref[key]["final"]["AP50"], r["base_after"]["AP50"]))
         for (method, shots), rows in sorted(pairs.items()):
