@@ -9,6 +9,7 @@ base store, and writes its figures to test-artifacts/chaos-report.json.
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import sqlite3
@@ -95,6 +96,20 @@ def settle(w: World, timeout: float, quiet_s: float = 3.0) -> tuple[bool, dict]:
     return False, delivery_facts(w)
 
 
+def shown(w: World, result: dict, services: tuple[str, ...] = ("filter", "inbox")) -> str:
+    """An assertion message CI prints whole: the figures, and the last link events each robot and
+    base service logged (a dict message is cut to 240 characters, and CI keeps no artifacts)."""
+    lines = [json.dumps(result, sort_keys=True, default=str)]
+    for name in services:
+        proc = w.procs.get(name)
+        if proc is None:
+            continue
+        events = [ln.rstrip() for ln in proc.lines if "WARNING" in ln or "ERROR" in ln or "link guard" in ln
+                  or "reachable" in ln or "stopped" in ln]
+        lines += [f"{name}, last of {len(events)} link events:", *events[-12:]]
+    return "\n".join(lines)
+
+
 def assert_delivery(f: dict) -> None:
     assert f["waiting"] == 0, f                                        # nothing left on the robot
     assert f["delivered"] == f["selected"] - f["evicted"], f          # every scene not evicted arrived
@@ -147,7 +162,7 @@ def test_blackout_during_a_burst(world_factory, tmp_path):
               "router_logs": [l.strip() for l in w.procs["base-router"].lines if "link" in l][-12:],
               "elapsed_s": round(time.time() - t_start, 1)}
     report(w, "2_blackout_10s_burst", result)
-    assert ok, result
+    assert ok, shown(w, result)
     assert_delivery(f)
     assert f["evicted"] > 0, f                                         # it did overflow
     assert during["delivered"] == before["delivered"] or during["delivered"] - before["delivered"] <= 4, result
@@ -193,7 +208,7 @@ def test_filter_killed_with_scenes_in_its_outbox(world_factory, tmp_path):
     result = {**f, "waiting_at_kill": before["waiting"], "selected_at_kill": before["selected"],
               "delivered_at_kill": before["delivered"], "drained_after_restore_s": drained_s}
     report(w, "5_filter_killed_with_outbox", result)
-    assert ok, result
+    assert ok, shown(w, result)
     assert before["waiting"] > 0 and f["selected"] == before["selected"], result   # counters survived the kill
     assert_delivery(f)
 
@@ -233,7 +248,7 @@ def test_flapping_link_with_verdicts(world_factory, tmp_path):
     result["ui_redeliveries_logged"] = w.procs["ui"].output.count("appeared: sent")
     result["verdicts_acked_at_base"] = w.feedback_acked()
     report(w, "3_flapping_2s_x10", result)
-    assert ok, result
+    assert ok, shown(w, result)
     assert_delivery(f)
     assert posted and result["verdict_ids_applied_once"], result
     # Feedback is acked (feedback-ack) and the UI re-sends every unacked verdict each second; the
@@ -275,7 +290,7 @@ def test_a_reset_of_every_connection_mid_traffic(world_factory, tmp_path):
               "router_logs": [l.strip() for l in w.procs["base-router"].lines if "link" in l][-14:]}
     report(w, "6_reset_mid_traffic", result)
     assert scenes_ok and verdicts_ok, result                          # both directions within 10 s
-    assert ok, result
+    assert ok, shown(w, result)
     assert_delivery(f)
     assert f["feedback_applied"] == len(posted) and len(applied) == len(set(applied)), result
     assert result["verdicts_applied_in_order"], result
@@ -354,7 +369,7 @@ def test_loss_delay_rate_and_control_latency(world_factory, tmp_path):
     assert lossy["verdict_ids_applied_once"] and lossy["verdicts_applied_in_order"], result
     assert result["control_latency_lossy_robot_to_base"]["n"] > 0, result
     # and after it
-    assert ok, result
+    assert ok, shown(w, result)
     assert_delivery(f)
     sat = result["control_latency_saturated_robot_to_base"]
     assert sat["n"] >= phase_a * 4 and sat["p99"] <= 0.5, result       # control overtakes bulk
@@ -414,7 +429,7 @@ def test_inbox_and_ui_killed_and_restarted(world_factory, tmp_path):
               "verdicts_applied": f["feedback_applied"], "verdict_ids_applied_once": len(applied) == len(set(applied)),
               "verdicts_applied_in_order": applied == [v for v in posted if v in applied]}
     report(w, "4_inbox_ui_killed", result)
-    assert ok and applied_ok, result
+    assert ok and applied_ok, shown(w, result)
     assert_delivery(f)
     assert result["selected_while_base_down"] > 0 and result["verdict_ids_applied_once"], result
     assert result["verdicts_applied_in_order"], result
