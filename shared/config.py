@@ -108,6 +108,7 @@ class FilterSection:
     feedback_buffer: int
     feature_store: int
     snapshot_period_s: float
+    inbox_recheck_s: float
 
 
 @dataclass(frozen=True)

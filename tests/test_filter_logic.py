@@ -90,3 +90,25 @@ def test_feedback_for_unknown_or_other_robot_is_ignored(backbone, tmp_path):
                 FeedbackAck("r1", 1, "e").encode()):                   # garbage, truncated, wrong type
         assert not f.on_feedback("k", bad)
     assert f.bad.counts == {"frame": 1, "feedback": 4} and f.counters()["feedback_fseq"] == 1
+
+
+def test_inbox_presence_repairs_a_stale_delete_and_ignores_replies_older_than_a_delete():
+    """The filter's view of the base inbox (services/robot/filter.py, InboxPresence): events decide at
+    once; while it seems gone a query is due every recheck_s, and only a reply to a query asked after
+    the last DELETE brings it back (a stale DELETE, or a PUT lost, must not hold the outbox for good)."""
+    from services.robot.filter import InboxPresence
+
+    p = InboxPresence(5.0)
+    assert p.query_due(online=False, now=0.0) == 0          # a session's start: ask at once
+    assert p.query_due(online=False, now=4.9) is None        # ... then not before recheck_s
+    assert p.on_event(True) is True                          # the history's PUT
+    assert p.query_due(online=True, now=100.0) is None       # seen: no queries
+    assert p.on_event(False) is False                        # a DELETE (real or stale)
+    tag = p.query_due(online=False, now=100.0)
+    assert tag == 1 and p.queries == 2
+    assert p.on_reply(0) is None                             # asked before that DELETE: older news
+    assert p.on_reply(tag) is True                           # the token is there after all
+    late = p.query_due(online=False, now=200.0)
+    assert p.on_event(False) is False and p.on_reply(late) is None   # a DELETE overtook the reply
+    with pytest.raises(ValueError, match="inbox_recheck_s"):
+        InboxPresence(0)

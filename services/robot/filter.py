@@ -33,6 +33,45 @@ from services.runtime import Rejections, StatusReporter, start_service, stop_eve
 log = logging.getLogger("filter")
 
 
+class InboxPresence:
+    """Whether the base inbox is on the bus, as the filter's session sees it: its liveliness token's
+    events, and while it seems gone, a liveliness query every ``recheck_s``.
+
+    The events alone are edge-triggered: a PUT missed or a stale DELETE leaves a filter holding its
+    outbox for good although the inbox is there, and no later event would repair it. (Suspected in
+    CI's chaos scenario 1 [tun], 2026-12-24: after the loss was cleared the filter put almost no
+    scene for 120 s, 153 puts in all, 46 of them re-sends, while its guard reopened no session; its
+    logs were not kept.) The query is the level check. A reply to a query asked before a DELETE
+    is older than it and is ignored, so a filter does not go on sending into an inbox that left.
+
+    Pure: :meth:`query_due` says when to ask (and returns the tag to answer with), :meth:`on_event`
+    and :meth:`on_reply` what the session delivered; each returns the presence they imply, or None.
+    One per session: a closed session's late callbacks feed its own tracker, which nobody reads.
+    """
+
+    def __init__(self, recheck_s: float):
+        if not recheck_s > 0:
+            raise ValueError(f"filter.inbox_recheck_s must be > 0, got {recheck_s!r}")
+        self.recheck_s = float(recheck_s)
+        self.losses = 0                    # DELETEs seen: the tag of a query asked after the last one
+        self.asked_at = float("-inf")
+        self.queries = 0
+
+    def query_due(self, online: bool, now: float) -> int | None:
+        if online or now - self.asked_at < self.recheck_s:
+            return None
+        self.asked_at, self.queries = now, self.queries + 1
+        return self.losses
+
+    def on_event(self, put: bool) -> bool:
+        if not put:
+            self.losses += 1
+        return put
+
+    def on_reply(self, tag: int) -> bool | None:
+        return True if tag == self.losses else None
+
+
 class RobotFilter:
     """The filter's logic, free of Zenoh: feed it messages, it tells what to publish."""
 
@@ -187,7 +226,7 @@ class RobotFilter:
         return out
 
     def counters(self) -> dict:
-        c = {"frames_scored": self.frames_scored, "outbox_count": len(self.outbox),
+        c = {"frames_scored": self.frames_scored, "outbox_count": len(self.outbox), "base_online": int(self.base_online),
              "outbox_bytes": self.outbox.nbytes, "memory_size": self.scorer.memory.n,
              "last_score": self.last_score, "bad_messages": self.bad.total,
              **{f"bad_{k}": v for k, v in self.bad.counts.items()}, **self.feedback.counters()}
@@ -197,6 +236,21 @@ class RobotFilter:
         for name in ("selected", "evicted", "sent", "resent", "acked", "feedback_applied"):
             c[name] = self.outbox.counter(name)
         return c
+
+
+def token_events(box: Mailbox):
+    """A liveliness subscriber's callback: ``("event", b"+" | b"-")`` into ``box`` (copy and return)."""
+    def on_token(sample: zenoh.Sample) -> None:
+        box.offer("event", b"+" if sample.kind == zenoh.SampleKind.PUT else b"-")
+    return on_token
+
+
+def token_replies(box: Mailbox, tag: int):
+    """A liveliness query's callback: ``("reply", tag)`` into ``box`` for each token that answers."""
+    def on_reply(reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            box.offer("reply", str(tag).encode())
+    return on_reply
 
 
 def main(cfg) -> int:
@@ -213,7 +267,7 @@ def main(cfg) -> int:
         from services.robot.sources import image_folder
         log_.info("prefilled memory with %d scenes", scorer.prefill(image_folder(Path(cfg.memory.prefill))))
     log_.info("outbox holds %d scenes from before", len(outbox))
-    frames, control, detections, base_alive = LatestSlot(), Mailbox(), Mailbox(1000), Mailbox(1000)
+    frames, control, detections = LatestSlot(), Mailbox(), Mailbox(1000)
     core.base_online = False
     # Scenes are put from their own thread: a reliable put on a congested or dead link blocks, and
     # the filter must keep scoring (and selecting) frames meanwhile.
@@ -223,14 +277,14 @@ def main(cfg) -> int:
     for opened in service_sessions(cfg, "filter", log, stop):  # a new session only if the guard asks
         session = opened.session
         core.base_online = False  # until this session sees the inbox's token
+        # this session's own: a closed session's late token events must not decide this one's state
+        base_alive, presence = Mailbox(1000), InboxPresence(cfg.filter.inbox_recheck_s)
         subs = [subscribe(session, keys.frame(robot), frames),
                 subscribe(session, keys.scene_ack(robot), control),
                 subscribe(session, keys.feedback(robot), control),
                 subscribe(session, keys.detections(robot), detections),
-                session.liveliness().declare_subscriber(
-                    keys.alive("base", "inbox"),
-                    lambda s: base_alive.offer(str(s.key_expr), b"+" if s.kind == zenoh.SampleKind.PUT else b"-"),
-                    history=True)]
+                session.liveliness().declare_subscriber(keys.alive("base", "inbox"), token_events(base_alive),
+                                                        history=True)]
 
         def put_scenes(batch: list[Scene]) -> None:
             try:
@@ -252,8 +306,14 @@ def main(cfg) -> int:
         while not stop.is_set() and not opened.lost:
             for key, payload in detections.drain():
                 core.on_detections(key, payload)
-            for _, sign in base_alive.drain():
-                core.on_base_alive(sign == b"+")
+            for kind, sign in base_alive.drain():
+                alive = presence.on_event(sign == b"+") if kind == "event" else presence.on_reply(int(sign))
+                if alive is not None:
+                    core.on_base_alive(alive)
+            tag = presence.query_due(core.base_online, time.monotonic())
+            if tag is not None:   # returns at once; a reply lands in base_alive
+                session.liveliness().get(keys.alive("base", "inbox"), token_replies(base_alive, tag),
+                                         timeout=presence.recheck_s)
             for key, payload in control.drain():
                 (core.on_ack if key.endswith("scene-ack") else core.on_feedback)(key, payload)
             if core.ack_due and (acking is None or acking.done()):
@@ -269,7 +329,8 @@ def main(cfg) -> int:
             if sending is None or sending.done():
                 batch = core.scenes_to_send()
                 sending = sender.submit(put_scenes, batch) if batch else None
-            status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced})
+            status.maybe_publish(meter.rate(), {**core.counters(), "frames_skipped": frames.replaced,
+                                                "inbox_queries": presence.queries})
             if time.monotonic() - last_snapshot > cfg.filter.snapshot_period_s:
                 core.save_memory()
                 last_snapshot = time.monotonic()
