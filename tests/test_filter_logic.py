@@ -98,9 +98,10 @@ def test_inbox_presence_repairs_a_stale_delete_and_ignores_replies_older_than_a_
     the last DELETE brings it back (a stale DELETE, or a PUT lost, must not hold the outbox for good)."""
     from services.robot.filter import InboxPresence
 
-    p = InboxPresence(5.0)
-    assert p.query_due(online=False, now=0.0) == 0          # a session's start: ask at once
-    assert p.query_due(online=False, now=4.9) is None        # ... then not before recheck_s
+    p = InboxPresence(5.0, now=0.0)                          # a session's start: its subscriber's history tells
+    assert p.query_due(online=False, now=4.9) is None        # ... so the first query waits recheck_s
+    assert p.query_due(online=False, now=5.0) == 0
+    assert p.query_due(online=False, now=9.9) is None        # ... and so does the next
     assert p.on_event(True) is True                          # the history's PUT
     assert p.query_due(online=True, now=100.0) is None       # seen: no queries
     assert p.on_event(False) is False                        # a DELETE (real or stale)
@@ -111,4 +112,4 @@ def test_inbox_presence_repairs_a_stale_delete_and_ignores_replies_older_than_a_
     late = p.query_due(online=False, now=200.0)
     assert p.on_event(False) is False and p.on_reply(late) is None   # a DELETE overtook the reply
     with pytest.raises(ValueError, match="inbox_recheck_s"):
-        InboxPresence(0)
+        InboxPresence(0, now=0.0)

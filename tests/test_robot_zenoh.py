@@ -316,7 +316,9 @@ def test_scenes_wait_while_the_base_is_away_then_best_first(router, frames_dir, 
         time.sleep(1.5)
         base.pump()
         assert base.received == [] and base.filter_counter("sent") == 0   # nothing into a dead link
-        assert base.filter_counter("inbox_queries") >= 1 and base.filter_counter("base_online") == 0  # asked: not there
+        # while it is away the filter asks for its token (filter.inbox_recheck_s): no answer, nothing sent
+        assert base.wait(lambda: base.filter_counter("inbox_queries") >= 1, 15), filt.output
+        assert base.filter_counter("base_online") == 0 and base.filter_counter("sent") == 0
         base.token = base.session.liveliness().declare_token(KEYS.alive("base", "inbox"))
         assert base.wait(lambda: base.filter_counter("outbox_count") == 0, 60), filt.output
         first = [s.score for s in base.received[:4]]                      # the first in-flight window

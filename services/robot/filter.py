@@ -49,12 +49,12 @@ class InboxPresence:
     One per session: a closed session's late callbacks feed its own tracker, which nobody reads.
     """
 
-    def __init__(self, recheck_s: float):
+    def __init__(self, recheck_s: float, now: float):
         if not recheck_s > 0:
             raise ValueError(f"filter.inbox_recheck_s must be > 0, got {recheck_s!r}")
         self.recheck_s = float(recheck_s)
         self.losses = 0                    # DELETEs seen: the tag of a query asked after the last one
-        self.asked_at = float("-inf")
+        self.asked_at = now                # a new session's subscriber reports the token itself (history)
         self.queries = 0
 
     def query_due(self, online: bool, now: float) -> int | None:
@@ -278,7 +278,7 @@ def main(cfg) -> int:
         session = opened.session
         core.base_online = False  # until this session sees the inbox's token
         # this session's own: a closed session's late token events must not decide this one's state
-        base_alive, presence = Mailbox(1000), InboxPresence(cfg.filter.inbox_recheck_s)
+        base_alive, presence = Mailbox(1000), InboxPresence(cfg.filter.inbox_recheck_s, time.monotonic())
         subs = [subscribe(session, keys.frame(robot), frames),
                 subscribe(session, keys.scene_ack(robot), control),
                 subscribe(session, keys.feedback(robot), control),
@@ -308,6 +308,8 @@ def main(cfg) -> int:
                 core.on_detections(key, payload)
             for kind, sign in base_alive.drain():
                 alive = presence.on_event(sign == b"+") if kind == "event" else presence.on_reply(int(sign))
+                if kind == "reply" and alive and not core.base_online:
+                    log_.warning("the base inbox's token answered a query while no event had announced it")
                 if alive is not None:
                     core.on_base_alive(alive)
             tag = presence.query_due(core.base_online, time.monotonic())
