@@ -130,7 +130,7 @@ def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int |
     from shared.config import load_config
     from shared.detection.model import load_checkpoint, read_bgr
     from shared.wire.protocol import Annotation, Detections, Frame, Keys, decode
-    from services.base.trainer import TrainerCore, queue_base_pool, run as run_trainer
+    from services.base.trainer import core_from_config, run as run_trainer
     from services.robot.detector import OnboardDetector, run as run_detector
     import cv2
     import socket
@@ -149,10 +149,10 @@ def bench_annotation_to_detection(timeout: float = 60.0, first_head_iters: int |
     if first_head_iters is not None:
         cfg = cfg.override({("trainer", "first_head_iters"): int(first_head_iters)})
     keys = Keys(cfg.bus.prefix)
-    trainer = TrainerCore(load_checkpoint(CHECKPOINT), Path(tmp) / "trainer", aquarium_dir(), idle_after_iters=500)
-    # the trainer's standing base pool (trainer.base_shots), cached before the annotation as a
-    # running trainer has it cached by then
-    queue_base_pool(trainer, cfg.trainer)
+    # the trainer as the config makes it (ratio, blend, calibration...), its standing base pool
+    # (trainer.base_shots) cached before the annotation as a running trainer has it cached by then
+    trainer = core_from_config(cfg.override({("trainer", "idle_after_iters"): 500}), model=load_checkpoint(CHECKPOINT),
+                               image_root=aquarium_dir())
     while trainer.cache_base_image():
         pass
     robot = OnboardDetector(load_checkpoint(CHECKPOINT), "benchbot", 0.3)

@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m research.probe_same_object", description=__doc__.split("\n")[0])
     ap.add_argument("--novel", default="puffin,starfish,stingray")
     ap.add_argument("--iterations", type=int, default=2000, help="fine-tuning steps after the imprint (0 = imprint only)")
-    ap.add_argument("--ratio", type=float, default=3.0, help="trainer.ratio")
+    ap.add_argument("--ratio", type=float, default=None, help="trainer.ratio (default: the config's)")
     ap.add_argument("--mirror-shots", action=argparse.BooleanOptionalAction, default=True,
                     help="trainer.mirror_shots: the box also embedded in the mirrored frame (the trainer's default)")
     ap.add_argument("--imprint-blend", type=float, default=None, metavar="SHARE",
@@ -112,6 +112,7 @@ def main(argv=None) -> int:
     args.base_shots = tcfg.base_shots if args.base_shots is None else args.base_shots
     args.calibration_images = tcfg.calibration_images if args.calibration_images is None else args.calibration_images
     args.floor = tcfg.calibration_floor if args.floor is None else args.floor
+    args.ratio = tcfg.ratio if args.ratio is None else args.ratio
     args.imprint_blend = tcfg.imprint_blend if args.imprint_blend is None else args.imprint_blend
     if args.false_alarm_rates and args.calibration_images <= 0:
         ap.error("--false-alarm-rates needs calibration photos (--calibration-images > 0)")

@@ -118,7 +118,7 @@ def test_same_object_boxes_the_annotated_stingray_again_and_lower_thresholds_box
                                              "--false-alarm-rates", 0.5, "--scores", tmp_path / "s.json")) == 0
     captured = capsys.readouterr()
     m = re.match(r"1 camera moves over photos of stingray; false alarms on (\d+) frames without them; "
-                 r"3 iterations, r = 3, base pool 8 images \(3-shot\), 12 calibration photos\n", captured.out)
+                 r"3 iterations, r = 1, base pool 8 images \(3-shot\), 12 calibration photos\n", captured.out)
     assert m and int(m.group(1)) > 5, captured.out
     assert re.search(r"probe: move 31 \(stingray\): \d+ of 10 later frames hit at 0.5, "
                      r"other moves of the class hit \d of 1", captured.err), captured.err

@@ -47,7 +47,7 @@ log = logging.getLogger("trainer")
 class TrainerCore:
     """The trainer's logic, free of Zenoh: feed it annotations, step it, ask it for heads."""
 
-    def __init__(self, model, state_dir: Path | None, image_root: Path, ratio: float = 3.0, lr: float = 0.01,
+    def __init__(self, model, state_dir: Path | None, image_root: Path, ratio: float = 1.0, lr: float = 0.01,
                  batch: int = 4, idle_after_iters: int = 10000, head_dtype: str = "float16", seed: int = 0,
                  imprint: str = "centred", fixed: str = "base", regression: str = "base-mean",
                  calibration_false_alarms: float = 0.05, calibration_floor: float = 0.1,
