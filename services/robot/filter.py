@@ -39,9 +39,9 @@ class InboxPresence:
 
     The events alone are edge-triggered: a PUT missed or a stale DELETE leaves a filter holding its
     outbox for good although the inbox is there, and no later event would repair it. (Suspected in
-    CI's chaos scenario 1 [tun], 2026-12-24: after the loss was cleared the filter put almost no
-    scene for 120 s, 153 puts in all, 46 of them re-sends, while its guard reopened no session; its
-    logs were not kept.) The query is the level check. A reply to a query asked before a DELETE
+    CI's chaos scenario 1 [tun] on 2026-12-25: after the loss was cleared the filter put almost no
+    scene for 120 s, 153 puts in all, 46 of them re-sends; its logs were not kept, so this is a
+    reading of its counters, not a diagnosis.) The query is the level check. A reply to a query asked before a DELETE
     is older than it and is ignored, so a filter does not go on sending into an inbox that left.
 
     Pure: :meth:`query_due` says when to ask (and returns the tag to answer with), :meth:`on_event`
@@ -226,9 +226,9 @@ class RobotFilter:
         return out
 
     def counters(self) -> dict:
-        c = {"frames_scored": self.frames_scored, "outbox_count": len(self.outbox), "base_online": int(self.base_online),
-             "outbox_bytes": self.outbox.nbytes, "memory_size": self.scorer.memory.n,
-             "last_score": self.last_score, "bad_messages": self.bad.total,
+        c = {"frames_scored": self.frames_scored, "outbox_count": len(self.outbox),
+             "base_online": int(self.base_online), "outbox_bytes": self.outbox.nbytes,
+             "memory_size": self.scorer.memory.n, "last_score": self.last_score, "bad_messages": self.bad.total,
              **{f"bad_{k}": v for k, v in self.bad.counts.items()}, **self.feedback.counters()}
         threshold = getattr(self.select, "threshold", None)
         if threshold is not None and np.isfinite(threshold):
